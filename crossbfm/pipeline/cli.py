@@ -1,0 +1,197 @@
+"""The ``pipeline`` command.
+
+Exit codes:
+    0  success
+    1  a stage failed (its finished units are kept; the message lists each failed unit)
+    2  bad configuration or usage (unknown stage or parameter, wrong type)
+    3  the workspace is locked by another run (use --wait to queue behind it)
+    4  verify found outputs that no longer match their manifests
+    5  a requested stage is registered but not implemented yet
+  130  interrupted (Ctrl-C); published units are kept
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from crossbfm.errors import CrossBFMError, IntegrityError
+from crossbfm.pipeline.config import params_to_toml, parse_override
+from crossbfm.pipeline.store import DEFAULT_WORKSPACE
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="CrossBFM pipeline: ingest -> retarget -> align -> label -> encoder -> tracker -> evaluate.",
+    epilog="Exit codes: 0 ok, 1 stage failed, 2 bad configuration, 3 workspace locked, "
+    "4 verify found corruption, 5 stage not implemented, 130 interrupted.",
+)
+
+Workspace = Annotated[Path, typer.Option("--workspace", "-w", help="Workspace folder holding the store.")]
+ConfigFile = Annotated[Path | None, typer.Option("--config", "-c", help="TOML configuration (default: <workspace>/pipeline.toml).")]
+Sets = Annotated[list[str] | None, typer.Option("--set", "-s", help="Override a parameter: stage.param=value (repeatable).")]
+Graph = Annotated[str | None, typer.Option("--graph", help="Extension stage graph, module:ATTR.", hidden=True)]
+Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="Only errors.")]
+
+
+def _open(workspace: Path, config: Path | None, sets: list[str] | None, graph: str | None):
+    from crossbfm.pipeline.api import open_pipeline
+
+    overrides: dict[str, Any] = {}
+    for text in sets or []:
+        stage, param, value = parse_override(text)
+        overrides[f"{stage}.{param}"] = value
+    return open_pipeline(workspace, config, overrides, graph)
+
+
+def _console(quiet: bool = False):
+    from rich.console import Console
+
+    return Console(quiet=quiet)
+
+
+@app.command()
+def run(
+    until: Annotated[str | None, typer.Option(help="Last stage to bring up to date (default: last implemented).")] = None,
+    from_: Annotated[str | None, typer.Option("--from", help="Re-run this stage and everything after it.")] = None,
+    only: Annotated[str | None, typer.Option(help="Run only this stage; its inputs must be up to date.")] = None,
+    force: Annotated[list[str] | None, typer.Option(help="Rebuild this stage even if fresh (repeatable).")] = None,
+    jobs: Annotated[int | None, typer.Option("--jobs", "-j", help="Parallel units (default: number of cores).")] = None,
+    wait: Annotated[bool, typer.Option(help="Wait for the workspace lock instead of exiting.")] = False,
+    workspace: Workspace = DEFAULT_WORKSPACE,
+    config: ConfigFile = None,
+    set_: Sets = None,
+    graph: Graph = None,
+    quiet: Quiet = False,
+) -> None:
+    """Bring stages up to date, skipping everything whose content key is already in the store."""
+    from crossbfm.pipeline.reporting import RichReporter, summarize_metrics
+
+    pipeline = _open(workspace, config, set_, graph)
+    report = pipeline.run(until=until, from_=from_, only=only, force=tuple(force or ()), jobs=jobs, wait=wait, reporter=RichReporter(quiet))
+    console = _console(quiet)
+    for name, info in report.stages.items():
+        if info.get("metrics") and info["status"] == "built":
+            console.print(f"{name}: {summarize_metrics(info['metrics'], limit=20)}")
+
+
+@app.command()
+def status(workspace: Workspace = DEFAULT_WORKSPACE, config: ConfigFile = None, set_: Sets = None, graph: Graph = None) -> None:
+    """Each stage fresh, stale (and why), missing, corrupt or not implemented."""
+    from rich.table import Table
+
+    table = Table("stage", "status", "key", "why")
+    colours = {"fresh": "green", "stale": "yellow", "missing": "yellow", "corrupt": "red"}
+    for state in _open(workspace, config, set_, graph).status():
+        colour = colours.get(state.status, "dim")
+        table.add_row(state.stage, f"[{colour}]{state.status}[/{colour}]", state.key[:12], "; ".join(state.reasons))
+    _console().print(table)
+
+
+@app.command()
+def show(
+    stage: str,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the full manifest as JSON.")] = False,
+    workspace: Workspace = DEFAULT_WORKSPACE,
+    config: ConfigFile = None,
+    set_: Sets = None,
+    graph: Graph = None,
+) -> None:
+    """A stage's manifest: parameters, outputs, metrics, units and lineage."""
+    info = _open(workspace, config, set_, graph).show(stage)
+    if as_json:
+        print(json.dumps(info, indent=1, sort_keys=True))
+        return
+    from rich.table import Table
+
+    console = _console()
+    console.print(f"[bold]{stage}[/bold]  {info.get('status')}  key {info['key']}")
+    if "units" not in info:
+        console.print("; ".join(info.get("reasons", [])))
+        return
+    console.print(f"params: {json.dumps(info['params'], sort_keys=True)}")
+    console.print("lineage: " + ", ".join(f"{d} {k['key'][:12]}" for d, k in info["lineage"].items()) or "lineage: (source)")
+    if info["metrics"]:
+        table = Table("metric", "value")
+        for k, v in info["metrics"].items():
+            table.add_row(k, json.dumps(v) if not isinstance(v, str) else v)
+        console.print(table)
+    units = Table("unit", "files", "bytes", "metrics")
+    for unit in info["units"]:
+        size = sum(o["bytes"] for o in unit["outputs"])
+        scalars = {k: v for k, v in unit["metrics"].items() if isinstance(v, int | float)}
+        units.add_row(unit["name"], str(len(unit["outputs"])), f"{size:,}", json.dumps(scalars)[:120])
+    console.print(units)
+
+
+@app.command()
+def verify(workspace: Workspace = DEFAULT_WORKSPACE, graph: Graph = None) -> None:
+    """Re-hash every stored output against its manifest; exit 4 naming each damaged file."""
+    problems = _open(workspace, None, None, graph).verify()
+    if not problems:
+        _console().print("all outputs match their manifests")
+        return
+    lines = [f"{folder}/{path}" for damaged in problems.values() for folder, paths in damaged.items() for path in paths]
+    raise IntegrityError("outputs that no longer match their manifests:\n  " + "\n  ".join(lines))
+
+
+@app.command()
+def gc(
+    dry_run: Annotated[bool, typer.Option(help="List what would be removed.")] = False,
+    workspace: Workspace = DEFAULT_WORKSPACE,
+    config: ConfigFile = None,
+    set_: Sets = None,
+    graph: Graph = None,
+) -> None:
+    """Drop store entries and units the current configuration does not reference."""
+    removed = _open(workspace, config, set_, graph).gc(dry_run=dry_run)
+    verb = "would remove" if dry_run else "removed"
+    _console().print(f"{verb} {len(removed)} store folders")
+    for path in removed:
+        _console().print(f"  {path}")
+
+
+@app.command()
+def stages(graph: Graph = None) -> None:
+    """The stage graph in order, with inputs and whether each is implemented."""
+    from crossbfm.pipeline.api import load_graph
+    from crossbfm.pipeline.registry import default_graph
+
+    for stage in (load_graph(graph) or default_graph()).stages:
+        flag = "" if stage.implemented else "  (not implemented yet)"
+        inputs = ", ".join(stage.inputs) or "-"
+        print(f"{stage.name:<9} <- {inputs:<24} {stage.description}{flag}")
+
+
+@app.command()
+def config(workspace: Workspace = DEFAULT_WORKSPACE, config: ConfigFile = None, set_: Sets = None, graph: Graph = None) -> None:
+    """Print the resolved configuration as TOML (defaults + file + --set)."""
+    print(params_to_toml(_open(workspace, config, set_, graph).params))
+
+
+def main() -> None:
+    try:
+        app(standalone_mode=False)
+    except CrossBFMError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(exc.exit_code)
+    except KeyboardInterrupt:
+        print("interrupted; published units are kept", file=sys.stderr)
+        sys.exit(130)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except Exception as exc:  # click usage errors
+        import click
+
+        if isinstance(exc, click.ClickException):
+            exc.show()
+            sys.exit(2)
+        raise
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,177 @@
+"""Configuration: stage parameter defaults, a TOML file, and ``--set stage.param=value`` overrides.
+
+Precedence, lowest first: the dataclass defaults shipped with each stage, the TOML file
+(``pipeline.toml`` in the workspace, or ``--config FILE``), then ``--set`` overrides. Tables are
+stage names, keys are parameter names::
+
+    [ingest]
+    source = "lafan"
+    lafan_dir = "/data/lafan1"
+
+    [retarget]
+    robots = ["g1", "t1"]
+
+Unknown stages or parameters and values of the wrong type are :class:`ConfigError` with a
+did-you-mean suggestion. Resolving never mutates anything: it returns new frozen objects.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import tomllib
+import types
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from crossbfm.errors import ConfigError
+from crossbfm.pipeline.registry import StageGraph
+from crossbfm.pipeline.stage import Params
+
+CONFIG_FILE_NAME = "pipeline.toml"
+
+
+def _suggest(name: str, choices: list[str]) -> str:
+    close = difflib.get_close_matches(name, choices, n=1, cutoff=0.5)
+    return f"; did you mean {close[0]!r}?" if close else f" (valid: {', '.join(sorted(choices))})"
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """``"stage.param=value"`` -> (stage, param, value); the value is read as a TOML literal,
+    falling back to a plain string (so ``--set ingest.source=lafan`` needs no quotes)."""
+    key, sep, raw = text.partition("=")
+    stage, dot, param = key.strip().partition(".")
+    if not sep or not dot or not stage or not param:
+        raise ConfigError(f"--set expects stage.param=value, got {text!r}")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return stage, param, value
+
+
+def _coerce(value: Any, annotation: Any, where: str) -> Any:
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        if value is None or (type(None) in args and isinstance(value, str) and value.lower() in ("none", "")):
+            if type(None) in args:
+                return None
+        errors = []
+        for option in (a for a in args if a is not type(None)):
+            try:
+                return _coerce(value, option, where)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if len(errors) == 1 else f"{where}: {value!r} matches none of {args}")
+    if origin is typing.Literal:
+        if value not in args:
+            raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(repr, args))}")
+        return value
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        item_type = args[0] if args else Any
+        return tuple(_coerce(v, item_type, f"{where}[{i}]") for i, v in enumerate(value))
+    if annotation is Any:
+        return value
+    if annotation is bool:
+        if isinstance(value, bool):
+            return value
+    elif annotation is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif annotation is float:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return float(value)
+    elif annotation is str:
+        if isinstance(value, str):
+            return value
+    else:
+        raise ConfigError(f"{where}: unsupported parameter type {annotation!r}")
+    raise ConfigError(f"{where}: expected {annotation.__name__}, got {value!r}")
+
+
+def build_params(params_type: type[Params], values: Mapping[str, Any], stage: str) -> Params:
+    """A ``params_type`` instance from defaults plus ``values``, validated against the annotations."""
+    hints = typing.get_type_hints(params_type)
+    fields = {f.name: f for f in dataclasses.fields(params_type)}
+    coerced = {}
+    for name, value in values.items():
+        if name not in fields:
+            raise ConfigError(f"unknown parameter {stage}.{name}{_suggest(name, list(fields))}")
+        coerced[name] = _coerce(value, hints[name], f"{stage}.{name}")
+    try:
+        return params_type(**coerced)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"invalid parameters for stage {stage!r}: {exc}") from None
+
+
+def load_config_file(path: Path) -> dict[str, dict[str, Any]]:
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    for stage, table in data.items():
+        if not isinstance(table, dict):
+            raise ConfigError(f"{path}: top-level key {stage!r} must be a [stage] table")
+    return data
+
+
+def resolve_params(
+    graph: StageGraph,
+    config_file: Path | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> dict[str, Params]:
+    """Parameters of every stage in ``graph``.
+
+    Args:
+        config_file: TOML file; ``None`` means defaults only.
+        overrides: ``{"stage.param": value}`` (values already parsed) applied last.
+    """
+    layered: dict[str, dict[str, Any]] = {name: {} for name in graph.names}
+    sources: list[tuple[str, dict[str, dict[str, Any]]]] = []
+    if config_file is not None:
+        sources.append((str(config_file), load_config_file(config_file)))
+    if overrides:
+        from_set: dict[str, dict[str, Any]] = {}
+        for dotted, value in overrides.items():
+            stage, _, param = dotted.partition(".")
+            if not param:
+                raise ConfigError(f"override {dotted!r} must be stage.param")
+            from_set.setdefault(stage, {})[param] = value
+        sources.append(("--set", from_set))
+    for origin, tables in sources:
+        for stage, table in tables.items():
+            if stage not in layered:
+                raise ConfigError(f"{origin}: unknown stage {stage!r}{_suggest(stage, list(graph.names))}")
+            layered[stage].update(table)
+    return {name: build_params(graph[name].Params, layered[name], name) for name in graph.names}
+
+
+def params_to_toml(params: Mapping[str, Params]) -> str:
+    """The resolved configuration as TOML (``pipeline config``)."""
+    lines: list[str] = []
+    for stage, p in params.items():
+        values = p.to_json()
+        if not values:
+            continue
+        lines.append(f"[{stage}]")
+        for name, value in values.items():
+            lines.append(f"{name} = {_toml_value(value)}" if value is not None else f"# {name} = (unset)")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)

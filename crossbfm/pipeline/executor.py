@@ -1,0 +1,132 @@
+"""Where units run. One small interface, so a distributed engine (Ray) plugs in without touching stages.
+
+An executor receives picklable :class:`UnitTask` objects and yields :class:`UnitOutcome` as units
+finish, in any order. The work itself is :func:`execute_unit`, which runs the stage's
+``run_unit`` into a temp folder, hashes every file, and publishes the unit atomically; an executor
+only decides where that function runs. A Ray executor would submit ``execute_unit`` as a remote
+function over a shared filesystem workspace.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import time
+import traceback
+from collections.abc import Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, Protocol
+
+from crossbfm.errors import CrossBFMError
+from crossbfm.pipeline.stage import Stage, StageContext, UnitSpec
+from crossbfm.pipeline.store import UNIT_RECORD_NAME, Store, hash_outputs, host_info, utc_now
+
+
+@dataclass(frozen=True)
+class UnitTask:
+    stage_path: str  # "module:Class", importable in any worker
+    context: StageContext
+    spec: UnitSpec
+    key: str
+    workspace: Path
+
+
+@dataclass(frozen=True)
+class UnitOutcome:
+    task: UnitTask
+    record: dict[str, Any] | None  # the published unit.json on success
+    error: str | None = None
+    unexpected: bool = False  # an exception outside the project's error tree (a bug)
+
+
+def stage_path(stage_cls: type[Stage]) -> str:
+    return f"{stage_cls.__module__}:{stage_cls.__qualname__}"
+
+
+def load_stage(path: str) -> Stage:
+    module, _, name = path.partition(":")
+    return getattr(importlib.import_module(module), name)()
+
+
+def execute_unit(task: UnitTask) -> UnitOutcome:
+    """Run one unit and publish it; never raises (failures come back as outcomes)."""
+    store = Store(task.workspace)
+    tmp_dir = store.new_tmp_dir(f"unit-{task.key[:16]}")
+    start = time.perf_counter()
+    try:
+        stage = load_stage(task.stage_path)
+        metrics = dict(stage.run_unit(task.context, task.spec, tmp_dir) or {})
+        seconds = time.perf_counter() - start
+        record = {
+            "stage": stage.name,
+            "name": task.spec.name,
+            "key": task.key,
+            "metrics": metrics,
+            "outputs": hash_outputs(tmp_dir),
+            "run": {**host_info(), "seconds": round(seconds, 3), "finished": utc_now()},
+        }
+        store.publish(tmp_dir, store.unit_dir(stage.name, task.key), UNIT_RECORD_NAME, record)
+        return UnitOutcome(task, store.read_unit(stage.name, task.key))
+    except CrossBFMError as exc:
+        store.discard(tmp_dir)
+        return UnitOutcome(task, None, f"{type(exc).__name__}: {exc}")
+    except Exception as exc:  # a bug: report it with its traceback, keep the other units going
+        store.discard(tmp_dir)
+        detail = "".join(traceback.format_exception(exc)[-6:])
+        return UnitOutcome(task, None, f"{type(exc).__name__}: {exc}\n{detail}", unexpected=True)
+
+
+class Executor(Protocol):
+    """Runs unit tasks somewhere and yields their outcomes as they finish."""
+
+    jobs: int
+
+    def run(self, tasks: Sequence[UnitTask]) -> Iterator[UnitOutcome]: ...
+
+
+class InlineExecutor:
+    """Runs units one after another in this process (``--jobs 1``; easiest to debug)."""
+
+    jobs = 1
+
+    def run(self, tasks: Sequence[UnitTask]) -> Iterator[UnitOutcome]:
+        for task in tasks:
+            yield execute_unit(task)
+
+
+def _init_worker() -> None:
+    # One worker per core: math libraries imported later in the worker use one thread each.
+    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[name] = "1"
+
+
+class LocalProcessExecutor:
+    """A pool of ``jobs`` worker processes on this machine (spawned, so no inherited state)."""
+
+    def __init__(self, jobs: int):
+        self.jobs = max(1, jobs)
+
+    def run(self, tasks: Sequence[UnitTask]) -> Iterator[UnitOutcome]:
+        if len(tasks) <= 1:
+            # A single unit (a training run) gets this process and all its threads.
+            yield from InlineExecutor().run(tasks)
+            return
+        context = get_context("spawn")
+        with ProcessPoolExecutor(self.jobs, mp_context=context, initializer=_init_worker) as pool:
+            submitted = {pool.submit(execute_unit, task): task for task in tasks}
+            pending = set(submitted)
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    try:
+                        yield future.result()
+                    except Exception as exc:  # the worker process died (killed, out of memory)
+                        yield UnitOutcome(submitted[future], None, f"worker died: {exc!r}", unexpected=True)
+
+
+def make_executor(jobs: int | None) -> Executor:
+    count = jobs if jobs is not None else (os.cpu_count() or 1)
+    return InlineExecutor() if count <= 1 else LocalProcessExecutor(count)

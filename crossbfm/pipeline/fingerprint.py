@@ -1,0 +1,142 @@
+"""Content fingerprints: code, library versions, files, and the keys built from them.
+
+* Code: a stage's module plus every ``crossbfm`` module it imports, transitively (imports found in
+  the AST anywhere in a module, including inside functions). Each module contributes the dump of
+  its AST, so comments and formatting do not change keys but any code or docstring change does.
+* Libraries: installed distribution versions, read from metadata without importing them.
+* Files: sha256, streamed in 4 MiB blocks (hashlib releases the GIL and uses SHA-NI where present).
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import importlib.util
+from functools import lru_cache
+from importlib import metadata
+from pathlib import Path
+
+from crossbfm.errors import FingerprintError
+from crossbfm.pipeline.stage import JSONValue, canonical_json
+
+_BLOCK_BYTES = 4 << 20
+ROOT_PACKAGE = "crossbfm"
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb", buffering=0) as f:
+        buffer = bytearray(_BLOCK_BYTES)
+        view = memoryview(buffer)
+        while n := f.readinto(buffer):
+            digest.update(view[:n])
+    return digest.hexdigest()
+
+
+def content_key(payload: JSONValue) -> str:
+    """sha256 of the canonical JSON of ``payload``; non-JSON values raise instead of hashing to a placeholder."""
+    try:
+        return sha256_bytes(canonical_json(payload))
+    except (TypeError, ValueError) as exc:
+        raise FingerprintError(f"value cannot be hashed canonically: {exc}") from None
+
+
+def library_versions(names: tuple[str, ...]) -> dict[str, str]:
+    versions = {}
+    for name in sorted(set(names)):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "absent"
+    return versions
+
+
+_PACKAGE_DIR = Path(__file__).resolve().parents[1]
+
+
+@lru_cache(maxsize=None)
+def _module_source(module: str) -> tuple[Path, str] | None:
+    """Source of a module, located without importing it.
+
+    crossbfm modules are looked up on disk (no parent package runs); modules of an extension
+    package go through ``importlib.util.find_spec``.
+    """
+    if module.split(".")[0] == ROOT_PACKAGE:
+        parts = module.split(".")[1:]
+        candidates = [_PACKAGE_DIR.joinpath(*parts, "__init__.py")]
+        if parts:
+            candidates.insert(0, _PACKAGE_DIR.joinpath(*parts[:-1], parts[-1] + ".py"))
+    else:
+        try:
+            spec = importlib.util.find_spec(module)
+        except (ImportError, ValueError):
+            return None
+        candidates = [Path(spec.origin)] if spec is not None and spec.origin else []
+    for path in candidates:
+        if path.suffix == ".py" and path.is_file():
+            return path, path.read_text(encoding="utf-8")
+    return None
+
+
+def _is_package(path: Path) -> bool:
+    return path.name == "__init__.py"
+
+
+def _imported_modules(module: str, path: Path, tree: ast.AST, roots: frozenset[str]) -> set[str]:
+    """Modules of the ``roots`` packages named by import statements anywhere in ``tree``."""
+    package = module if _is_package(path) else module.rpartition(".")[0]
+    found: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base_parts = package.split(".")
+                base_parts = base_parts[: len(base_parts) - (node.level - 1)]
+                base = ".".join(base_parts + ([node.module] if node.module else []))
+            else:
+                base = node.module or ""
+            found.add(base)
+            # `from crossbfm.x import y` may import the submodule crossbfm.x.y
+            found.update(f"{base}.{alias.name}" for alias in node.names)
+    return {m for m in found if m.split(".")[0] in roots}
+
+
+@lru_cache(maxsize=None)
+def _module_closure(module: str) -> dict[str, str]:
+    """AST hash of ``module`` and of every module it imports from crossbfm or from its own
+    top-level package (an extension stage's package), transitively.
+
+    Parent packages (whose ``__init__`` runs on import) contribute their own AST, but their
+    imports are not followed: a package that re-exports its siblings would otherwise tie every
+    module's key to all of them.
+    """
+    roots = frozenset({ROOT_PACKAGE, module.split(".")[0]})
+    closure: dict[str, str] = {}
+    pending = [(module, True)]
+    while pending:
+        name, follow = pending.pop()
+        if name in closure or (found := _module_source(name)) is None:
+            continue  # `from crossbfm.x import function` also proposes "crossbfm.x.function"
+        path, source = found
+        tree = ast.parse(source, filename=str(path))
+        closure[name] = sha256_bytes(ast.dump(tree).encode())
+        if follow:
+            parts = name.split(".")
+            pending.extend((".".join(parts[:i]), False) for i in range(1, len(parts)))
+            pending.extend((m, True) for m in _imported_modules(name, path, tree, roots))
+    return closure
+
+
+def code_fingerprint(module: str) -> str:
+    """sha256 over the ASTs of ``module`` and every crossbfm module it imports, transitively."""
+    return content_key(_module_closure(module))
+
+
+def code_modules(module: str) -> list[str]:
+    """The module names that :func:`code_fingerprint` covers (for ``pipeline show``)."""
+    return sorted(_module_closure(module))

@@ -1,0 +1,89 @@
+"""How a run tells the user what it is doing: silent (Python API) or rich progress bars (CLI)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, Protocol
+
+
+class Reporter(Protocol):
+    def stage_cached(self, stage: str, key: str) -> None: ...
+    def stage_started(self, stage: str, total: int, reused: int) -> None: ...
+    def unit_finished(self, stage: str, unit: str, ok: bool) -> None: ...
+    def stage_units_done(self, stage: str) -> None: ...
+    def stage_built(self, stage: str, key: str, built: int, reused: int, metrics: Mapping[str, Any]) -> None: ...
+    def note(self, message: str) -> None: ...
+
+
+class SilentReporter:
+    def stage_cached(self, stage: str, key: str) -> None:
+        pass
+
+    def stage_started(self, stage: str, total: int, reused: int) -> None:
+        pass
+
+    def unit_finished(self, stage: str, unit: str, ok: bool) -> None:
+        pass
+
+    def stage_units_done(self, stage: str) -> None:
+        pass
+
+    def stage_built(self, stage: str, key: str, built: int, reused: int, metrics: Mapping[str, Any]) -> None:
+        pass
+
+    def note(self, message: str) -> None:
+        pass
+
+
+def summarize_metrics(metrics: Mapping[str, Any], limit: int = 8) -> str:
+    """The scalar metrics of a stage, ``name=value`` separated by spaces (first ``limit``)."""
+    items = [(k, v) for k, v in metrics.items() if isinstance(v, int | float) and not isinstance(v, bool)]
+    text = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in items[:limit])
+    return text + (" ..." if len(items) > limit else "")
+
+
+class RichReporter:
+    """One progress bar per stage that runs units; one line per cached or finished stage."""
+
+    def __init__(self, quiet: bool = False):
+        from rich.console import Console
+
+        self.console = Console(stderr=True, quiet=quiet)
+        self._progress = None
+        self._task = None
+
+    def stage_cached(self, stage: str, key: str) -> None:
+        self.console.print(f"[dim]{stage:<9}[/dim] cached  {key[:12]}")
+
+    def stage_started(self, stage: str, total: int, reused: int) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self._progress = Progress(
+            TextColumn(f"{stage:<9}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("{task.description}"),
+            console=self.console,
+            transient=True,
+        )
+        self._progress.start()
+        suffix = f"({reused} reused)" if reused else ""
+        self._task = self._progress.add_task(suffix, total=total)
+
+    def unit_finished(self, stage: str, unit: str, ok: bool) -> None:
+        if not ok:
+            self.console.print(f"[red]{stage:<9} failed  {unit}[/red]")
+        self._progress.update(self._task, advance=1, description=unit)
+
+    def stage_units_done(self, stage: str) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+            self._progress = None
+
+    def stage_built(self, stage: str, key: str, built: int, reused: int, metrics: Mapping[str, Any]) -> None:
+        summary = summarize_metrics(metrics)
+        self.console.print(f"[green]{stage:<9}[/green] built   {key[:12]}  units {built} built / {reused} reused  {summary}")
+
+    def note(self, message: str) -> None:
+        self.console.print(f"[yellow]{message}[/yellow]")

@@ -1,0 +1,270 @@
+"""The content-addressed store inside a workspace, atomic publishing, and the workspace lock.
+
+Layout (``<workspace>`` defaults to ``./.crossbfm``)::
+
+    <workspace>/pipeline.toml              optional configuration
+    <workspace>/lock                        held (flock) by the run that writes; names its holder
+    <workspace>/store/<stage>/<key>/        a published stage entry: manifest.json + stage-level files
+    <workspace>/store/<stage>/units/<key>/  a published unit: unit.json + the files it wrote
+    <workspace>/store/<stage>/latest.json   components of the last entry built (for `status` reasons)
+    <workspace>/store/tmp/                  work in progress; never read, cleared by the next run
+
+A folder is published by writing everything into ``store/tmp/…``, fsyncing the files and the
+record (``unit.json`` / ``manifest.json``, written last), then renaming the folder into place.
+Rename is atomic, so a crash at any point leaves either nothing or a complete entry. Each entry
+also keeps ``.stat.json`` (size and mtime per file), a cache that lets a run detect a modified
+output without re-hashing everything; ``verify`` re-hashes regardless.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import os
+import shutil
+import socket
+import time
+import uuid
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from crossbfm.errors import LockHeldError
+from crossbfm.pipeline.fingerprint import sha256_file
+from crossbfm.pipeline.stage import StageEntry
+
+DEFAULT_WORKSPACE = Path(".crossbfm")
+MANIFEST_NAME = "manifest.json"
+UNIT_RECORD_NAME = "unit.json"
+STAT_CACHE_NAME = ".stat.json"
+_RECORD_NAMES = frozenset({MANIFEST_NAME, UNIT_RECORD_NAME, STAT_CACHE_NAME})
+
+
+def write_json_atomic(path: Path, value: Any) -> None:
+    """Write JSON via a temp file, fsync and rename (the file is either old or new, never partial)."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(value, f, indent=1, sort_keys=True, allow_nan=False)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def hash_outputs(folder: Path) -> list[dict[str, Any]]:
+    """``[{"path", "sha256", "bytes"}]`` for every file under ``folder`` except store records, sorted."""
+    outputs = []
+    for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+        rel = path.relative_to(folder).as_posix()
+        if rel in _RECORD_NAMES:
+            continue
+        outputs.append({"path": rel, "sha256": sha256_file(path), "bytes": path.stat().st_size})
+    return outputs
+
+
+def _stat_snapshot(folder: Path, outputs: list[Mapping[str, Any]]) -> dict[str, list[int]]:
+    snapshot = {}
+    for out in outputs:
+        st = (folder / out["path"]).stat()
+        snapshot[out["path"]] = [st.st_size, st.st_mtime_ns]
+    return snapshot
+
+
+def check_outputs(folder: Path, outputs: list[Mapping[str, Any]], rehash: bool = False) -> list[str]:
+    """Relative paths of outputs that are missing or whose content changed.
+
+    Without ``rehash``, files whose size and mtime match the stat cache are trusted; others are
+    re-hashed (and the cache refreshed when they still match).
+    """
+    cache_path = folder / STAT_CACHE_NAME
+    try:
+        cache = json.loads(cache_path.read_text()) if not rehash else {}
+    except (OSError, ValueError):
+        cache = {}
+    bad, refreshed = [], False
+    for out in outputs:
+        path = folder / out["path"]
+        try:
+            st = path.stat()
+        except FileNotFoundError:
+            bad.append(out["path"])
+            continue
+        if cache.get(out["path"]) == [st.st_size, st.st_mtime_ns]:
+            continue
+        if st.st_size != out["bytes"] or sha256_file(path) != out["sha256"]:
+            bad.append(out["path"])
+            continue
+        cache[out["path"]] = [st.st_size, st.st_mtime_ns]
+        refreshed = True
+    if refreshed and not bad:
+        try:
+            write_json_atomic(cache_path, cache)
+        except OSError:
+            pass  # a read-only store still verifies; the cache is only an optimisation
+    return bad
+
+
+@dataclass(frozen=True)
+class Store:
+    """Paths and publishing inside one workspace."""
+
+    workspace: Path
+
+    @property
+    def root(self) -> Path:
+        return self.workspace / "store"
+
+    @property
+    def tmp(self) -> Path:
+        return self.root / "tmp"
+
+    def entry_dir(self, stage: str, key: str) -> Path:
+        return self.root / stage / key
+
+    def unit_dir(self, stage: str, key: str) -> Path:
+        return self.root / stage / "units" / key
+
+    def latest_path(self, stage: str) -> Path:
+        return self.root / stage / "latest.json"
+
+    def new_tmp_dir(self, label: str) -> Path:
+        self.tmp.mkdir(parents=True, exist_ok=True)
+        path = self.tmp / f"{label}-{os.getpid()}-{uuid.uuid4().hex[:12]}"
+        path.mkdir()
+        return path
+
+    def clear_tmp(self) -> None:
+        if self.tmp.exists():
+            shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def publish(self, tmp_dir: Path, final_dir: Path, record_name: str, record: Mapping[str, Any]) -> bool:
+        """Write the record last, fsync, rename ``tmp_dir`` to ``final_dir``.
+
+        Returns False (and discards ``tmp_dir``) when an identical key was published meanwhile
+        by another process; content is keyed, so the existing folder is equally valid.
+        """
+        for path in tmp_dir.rglob("*"):
+            if path.is_file():
+                with open(path, "rb") as f:
+                    os.fsync(f.fileno())
+        write_json_atomic(tmp_dir / record_name, record)
+        _fsync_dir(tmp_dir)
+        final_dir.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.rename(tmp_dir, final_dir)
+        except OSError as exc:
+            if exc.errno in (errno.ENOTEMPTY, errno.EEXIST):
+                shutil.rmtree(tmp_dir, ignore_errors=True)
+                return False
+            raise
+        _fsync_dir(final_dir.parent)
+        snapshot = _stat_snapshot(final_dir, list(record.get("outputs", [])))
+        write_json_atomic(final_dir / STAT_CACHE_NAME, snapshot)
+        return True
+
+    def discard(self, folder: Path) -> None:
+        """Remove a published folder: rename it away first so it never looks half-deleted."""
+        if not folder.exists():
+            return
+        self.tmp.mkdir(parents=True, exist_ok=True)
+        trash = self.tmp / f"discard-{uuid.uuid4().hex}"
+        os.rename(folder, trash)
+        shutil.rmtree(trash, ignore_errors=True)
+
+    def read_entry(self, stage: str, key: str) -> StageEntry | None:
+        path = self.entry_dir(stage, key)
+        try:
+            manifest = json.loads((path / MANIFEST_NAME).read_text())
+        except FileNotFoundError:
+            return None
+        return StageEntry(stage=stage, key=key, path=path, store_root=self.root, manifest=manifest)
+
+    def read_unit(self, stage: str, key: str) -> dict[str, Any] | None:
+        try:
+            return json.loads((self.unit_dir(stage, key) / UNIT_RECORD_NAME).read_text())
+        except FileNotFoundError:
+            return None
+
+    def read_latest(self, stage: str) -> dict[str, Any] | None:
+        try:
+            return json.loads(self.latest_path(stage).read_text())
+        except (FileNotFoundError, ValueError):
+            return None
+
+    def stages_on_disk(self) -> list[str]:
+        if not self.root.exists():
+            return []
+        return sorted(p.name for p in self.root.iterdir() if p.is_dir() and p.name != "tmp")
+
+    def entry_keys(self, stage: str) -> list[str]:
+        folder = self.root / stage
+        if not folder.exists():
+            return []
+        return sorted(p.name for p in folder.iterdir() if p.is_dir() and p.name != "units")
+
+    def unit_keys(self, stage: str) -> list[str]:
+        folder = self.root / stage / "units"
+        return sorted(p.name for p in folder.iterdir()) if folder.exists() else []
+
+
+def host_info() -> dict[str, Any]:
+    return {"host": socket.gethostname(), "pid": os.getpid()}
+
+
+def utc_now() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+@contextmanager
+def workspace_lock(workspace: Path, command: str, wait: bool, poll_s: float = 0.5) -> Iterator[None]:
+    """Hold the workspace's write lock (flock: released by the kernel if the holder dies).
+
+    With ``wait`` the caller blocks until the holder finishes; otherwise :class:`LockHeldError`
+    names the holder (pid, host, command, start time).
+    """
+    workspace.mkdir(parents=True, exist_ok=True)
+    path = workspace / "lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        announced = False
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                holder = _read_holder(path)
+                if not wait:
+                    raise LockHeldError(
+                        f"workspace {workspace} is locked by {holder}; "
+                        f"wait for it to finish or pass --wait"
+                    ) from None
+                if not announced:
+                    print(f"waiting for the workspace lock held by {holder} ...", flush=True)
+                    announced = True
+                time.sleep(poll_s)
+        info = {**host_info(), "command": command, "since": utc_now()}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(info).encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # closing releases the flock
+
+
+def _read_holder(path: Path) -> str:
+    try:
+        info = json.loads(path.read_text() or "{}")
+    except (OSError, ValueError):
+        return "another process"
+    return f"pid {info.get('pid')} on {info.get('host')} ({info.get('command')!r} since {info.get('since')})"

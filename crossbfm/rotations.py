@@ -1,0 +1,170 @@
+"""Vectorised rotation helpers. Quaternions are ``wxyz`` (scalar first, MuJoCo's order), unit norm.
+
+All functions broadcast over leading dimensions: ``(..., 4)`` quaternions, ``(..., 3)`` vectors,
+``(..., 3, 3)`` matrices. This is the only place quaternion component order is handled; code that
+talks to an ``xyzw`` library converts with :func:`xyzw_to_wxyz` / :func:`wxyz_to_xyzw`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_AXES = {"X": 0, "Y": 1, "Z": 2}
+
+
+def quat_mul(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Hamilton product ``q1 * q2`` (apply ``q2`` first, then ``q1``)."""
+    w1, x1, y1, z1 = np.moveaxis(q1, -1, 0)
+    w2, x2, y2, z2 = np.moveaxis(q2, -1, 0)
+    return np.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    """Conjugate (the inverse of a unit quaternion)."""
+    return q * np.array([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
+
+
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4)."""
+    w = q[..., :1]
+    xyz = q[..., 1:]
+    t = 2.0 * np.cross(xyz, v)
+    return v + w * t + np.cross(xyz, t)
+
+
+def quat_rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors by the inverse of ``q`` (world -> body when ``q`` is body -> world)."""
+    return quat_rotate(quat_conj(q), v)
+
+
+def quat_normalize(q: np.ndarray) -> np.ndarray:
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def quat_canonical(q: np.ndarray) -> np.ndarray:
+    """Pick the representative with ``w >= 0`` (q and -q are the same rotation)."""
+    return np.where(q[..., :1] < 0.0, -q, q)
+
+
+def quat_from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Quaternion of a rotation by ``angle`` [rad] about unit ``axis`` (..., 3)."""
+    half = 0.5 * np.asarray(angle)[..., None]
+    return np.concatenate([np.cos(half), np.sin(half) * axis], axis=-1)
+
+
+def quat_from_euler(angles_rad: np.ndarray, order: str) -> np.ndarray:
+    """Intrinsic Euler angles (..., 3) in the given axis ``order`` (e.g. ``"ZYX"``), as in BVH.
+
+    BVH channels ``Zrotation Yrotation Xrotation`` mean ``R = Rz(a0) @ Ry(a1) @ Rx(a2)``.
+    """
+    if len(order) != 3 or any(a not in _AXES for a in order):
+        raise ValueError(f"Euler order must be three of X/Y/Z, got {order!r}")
+    eye = np.eye(3)
+    result = None
+    for i, axis_name in enumerate(order):
+        q = quat_from_axis_angle(eye[_AXES[axis_name]], angles_rad[..., i])
+        result = q if result is None else quat_mul(result, q)
+    return result
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of unit quaternions."""
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        axis=-1,
+    ).reshape(q.shape[:-1] + (3, 3))
+
+
+def matrix_to_quat(m: np.ndarray) -> np.ndarray:
+    """Unit quaternions (w >= 0) of rotation matrices (..., 3, 3); numerically robust branch choice."""
+    m = np.asarray(m, dtype=np.float64)
+    trace = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    candidates = np.stack(
+        [
+            np.stack([1 + trace, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
+            np.stack([m[..., 2, 1] - m[..., 1, 2], 1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2], m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], -1),
+            np.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0], 1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2], m[..., 1, 2] + m[..., 2, 1]], -1),
+            np.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2]], -1),
+        ],
+        axis=-2,
+    )  # (..., 4 candidates, 4)
+    diag = np.stack([trace, m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]], -1)
+    best = np.argmax(diag, axis=-1)
+    q = np.take_along_axis(candidates, best[..., None, None], axis=-2)[..., 0, :]
+    return quat_canonical(quat_normalize(q))
+
+
+def quat_yaw(q: np.ndarray) -> np.ndarray:
+    """Heading angle [rad] about world Z of body frames ``q`` (angle of the body x axis in XY)."""
+    forward_w = quat_rotate(q, np.broadcast_to(np.array([1.0, 0.0, 0.0]), q.shape[:-1] + (3,)))
+    return np.arctan2(forward_w[..., 1], forward_w[..., 0])
+
+
+def heading_quat(q: np.ndarray) -> np.ndarray:
+    """Yaw-only quaternion with the heading of ``q`` (roll and pitch removed)."""
+    yaw = quat_yaw(q)
+    return quat_from_axis_angle(np.array([0.0, 0.0, 1.0]), yaw)
+
+
+def quat_to_tangent_normal(q: np.ndarray) -> np.ndarray:
+    """6D rotation features (..., 6): the rotated x axis (tangent) then z axis (normal)."""
+    m = quat_to_matrix(q)
+    return np.concatenate([m[..., :, 0], m[..., :, 2]], axis=-1)
+
+
+def quat_angle_between(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Angle [rad] of the relative rotation; q and -q count as equal."""
+    dot = np.abs(np.sum(q1 * q2, axis=-1))
+    return 2.0 * np.arccos(np.clip(dot, -1.0, 1.0))
+
+
+def quat_to_angular_velocity(q: np.ndarray, dt_s: float) -> np.ndarray:
+    """World-frame angular velocity [rad/s] (T, 3) from a quaternion sequence (T, 4), central differences."""
+    q = quat_canonical(q).copy()
+    # make the sequence sign-continuous before differencing
+    flips = np.sum(q[1:] * q[:-1], axis=-1) < 0
+    sign = np.cumprod(np.where(np.concatenate([[False], flips]), -1.0, 1.0))
+    q = q * sign[:, None]
+    dq = np.gradient(q, dt_s, axis=0)
+    omega = 2.0 * quat_mul(dq, quat_conj(q))
+    return omega[..., 1:]
+
+
+def xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
+    return np.concatenate([q[..., 3:], q[..., :3]], axis=-1)
+
+
+def wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
+    return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
+
+
+def quat_slerp(q0: np.ndarray, q1: np.ndarray, fraction: np.ndarray) -> np.ndarray:
+    """Spherical interpolation from ``q0`` to ``q1`` (..., 4) at ``fraction`` in [0, 1] (...,).
+
+    Takes the short way (``q1`` is flipped when ``q0 . q1 < 0``); falls back to normalised linear
+    interpolation where the two rotations nearly coincide.
+    """
+    fraction = np.asarray(fraction, dtype=np.float64)[..., None]
+    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(dot < 0.0, -q1, q1)
+    dot = np.abs(dot)
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    sin_theta = np.sin(theta)
+    nearly_equal = sin_theta < 1e-6
+    safe_sin = np.where(nearly_equal, 1.0, sin_theta)
+    w0 = np.where(nearly_equal, 1.0 - fraction, np.sin((1.0 - fraction) * theta) / safe_sin)
+    w1 = np.where(nearly_equal, fraction, np.sin(fraction * theta) / safe_sin)
+    return quat_normalize(w0 * q0 + w1 * q1)
