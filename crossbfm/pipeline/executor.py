@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from crossbfm.errors import CrossBFMError
-from crossbfm.pipeline.stage import Stage, StageContext, UnitSpec
+from crossbfm.pipeline.stage import Stage, StageContext, UnitSpec, canonical_json
 from crossbfm.pipeline.store import UNIT_RECORD_NAME, Store, hash_outputs, host_info, utc_now
 
 
@@ -59,6 +59,10 @@ def execute_unit(task: UnitTask) -> UnitOutcome:
     try:
         stage = load_stage(task.stage_path)
         metrics = dict(stage.run_unit(task.context, task.spec, tmp_dir) or {})
+        try:
+            canonical_json(metrics)
+        except (TypeError, ValueError) as exc:
+            raise CrossBFMError(f"unit metrics must be finite JSON values ({exc}): {metrics!r:.300}") from None
         seconds = time.perf_counter() - start
         record = {
             "stage": stage.name,

@@ -9,3 +9,14 @@ from toy_stages.source import SourceStage
 from toy_stages.total import TotalStage
 
 STAGES = (SourceStage, DoubleStage, TotalStage)
+
+from crossbfm.pipeline.stage import PlannedStage  # noqa: E402
+
+
+class ToyPlannedStage(PlannedStage):
+    name = "planned"
+    inputs = ("total",)
+    description = "a stage whose implementation has not landed"
+
+
+WITH_PLANNED = STAGES + (ToyPlannedStage,)
