@@ -26,7 +26,7 @@ from crossbfm.pipeline.executor import UnitTask, make_executor, stage_path
 from crossbfm.pipeline.fingerprint import code_fingerprint, code_modules, content_key, library_versions
 from crossbfm.pipeline.registry import StageGraph, default_graph
 from crossbfm.pipeline.reporting import Reporter, SilentReporter
-from crossbfm.pipeline.stage import Params, Stage, StageContext, StageEntry, UnitRecord, UnitSpec
+from crossbfm.pipeline.stage import Params, StageContext, StageEntry, UnitRecord, UnitSpec
 from crossbfm.pipeline.store import (
     DEFAULT_WORKSPACE,
     MANIFEST_NAME,

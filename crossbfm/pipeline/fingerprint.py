@@ -12,7 +12,7 @@ from __future__ import annotations
 import ast
 import hashlib
 import importlib.util
-from functools import lru_cache
+from functools import cache
 from importlib import metadata
 from pathlib import Path
 
@@ -58,7 +58,7 @@ def library_versions(names: tuple[str, ...]) -> dict[str, str]:
 _PACKAGE_DIR = Path(__file__).resolve().parents[1]
 
 
-@lru_cache(maxsize=None)
+@cache
 def _module_source(module: str) -> tuple[Path, str] | None:
     """Source of a module, located without importing it.
 
@@ -106,7 +106,7 @@ def _imported_modules(module: str, path: Path, tree: ast.AST, roots: frozenset[s
     return {m for m in found if m.split(".")[0] in roots}
 
 
-@lru_cache(maxsize=None)
+@cache
 def _module_closure(module: str) -> dict[str, str]:
     """AST hash of ``module`` and of every module it imports from crossbfm or from its own
     top-level package (an extension stage's package), transitively.

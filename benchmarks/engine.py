@@ -1,0 +1,99 @@
+"""Engine overhead and artifact hashing throughput.
+
+1. No-op ``pipeline run`` on a fully cached workspace (the toy graph of tests/toy_stages, sized like
+   a real corpus: ``--units`` clips x 2 stages + a reduction), as wall time of the whole process,
+   against the peer ``python -c pass`` (interpreter start-up) measured in the same run.
+   Target: under 1 s beyond Python start-up.
+2. sha256 of a large file through the store's hasher, against coreutils ``sha256sum``.
+   Target: >= 1 GB/s.
+
+    python benchmarks/engine.py [--units 256] [--hash-mb 1024] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from crossbfm.pipeline.fingerprint import sha256_file  # noqa: E402
+
+
+def _timed(cmd: list[str], env: dict[str, str], repeats: int) -> float:
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        subprocess.run(cmd, env=env, check=True, capture_output=True)
+        samples.append(time.perf_counter() - start)
+    return statistics.median(samples)
+
+
+def bench_noop(units: int, repeats: int) -> dict[str, float]:
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "tests"))
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "crossbfm.pipeline.cli", "run", "--graph", "toy_stages:STAGES", "-w", tmp,
+               "--set", f"source.n_items={units}", "--set", "source.length=100", "-q"]
+        subprocess.run(cmd + ["-j", "2"], env=env, check=True, capture_output=True)
+        noop_s = _timed(cmd, env, repeats)
+        python_s = _timed([sys.executable, "-c", "pass"], env, repeats)
+        import_s = _timed([sys.executable, "-c", "import crossbfm.pipeline.cli"], env, repeats)
+    return {"units": units * 2 + 1, "noop_run_s": noop_s, "python_startup_s": python_s,
+            "cli_import_s": import_s, "overhead_beyond_startup_s": noop_s - python_s}
+
+
+def bench_hash(megabytes: int, repeats: int) -> dict[str, float]:
+    with tempfile.NamedTemporaryFile(dir=ROOT, prefix=".hashbench-") as f:
+        block = os.urandom(1 << 20)
+        for _ in range(megabytes):
+            f.write(block)
+        f.flush()
+        path = Path(f.name)
+        sha256_file(path)  # warm the page cache
+        ours = min(_time(lambda: sha256_file(path)) for _ in range(repeats))
+        peer = min(_time(lambda: subprocess.run(["sha256sum", str(path)], check=True, capture_output=True)) for _ in range(repeats))
+    size_mb = megabytes * (1 << 20) / 1e6
+    return {"file_mb": size_mb, "ours_mb_s": size_mb / ours, "sha256sum_mb_s": size_mb / peer}
+
+
+def _time(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--units", type=int, default=256, help="items in the toy source stage")
+    parser.add_argument("--hash-mb", type=int, default=1024)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+
+    noop = bench_noop(args.units, args.repeats)
+    hashing = bench_hash(args.hash_mb, max(2, args.repeats // 2))
+    rows = [
+        ("no-op run, cached", f"{noop['noop_run_s']:.3f} s", f"python -c pass {noop['python_startup_s']:.3f} s",
+         f"+{noop['overhead_beyond_startup_s']:.3f} s", "< 1 s beyond start-up"),
+        ("  (import crossbfm.pipeline.cli)", f"{noop['cli_import_s']:.3f} s", "", "", ""),
+        ("sha256 throughput", f"{hashing['ours_mb_s']:.0f} MB/s", f"sha256sum {hashing['sha256sum_mb_s']:.0f} MB/s",
+         f"x{hashing['ours_mb_s'] / hashing['sha256sum_mb_s']:.2f}", ">= 1000 MB/s"),
+    ]
+    print(f"engine benchmark ({noop['units']} cached units, {hashing['file_mb']:.0f} MB file)")
+    print(f"{'measure':<34}{'crossbfm':>14}  {'peer':<28}{'ratio/delta':>12}  target")
+    for name, ours, peer, ratio, target in rows:
+        print(f"{name:<34}{ours:>14}  {peer:<28}{ratio:>12}  {target}")
+    if args.json:
+        args.json.write_text(json.dumps({"noop": noop, "hash": hashing}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

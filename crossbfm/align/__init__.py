@@ -1,0 +1,1 @@
+"""Canonical frames, per-robot distributions and the phase scan (the align stage's library)."""

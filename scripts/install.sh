@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Create a virtual environment and install crossbfm into it.
+#   bash scripts/install.sh [VENV_DIR=.venv] [EXTRAS]     e.g.  bash scripts/install.sh .venv test
+# torch is installed first and pinned to 2.13.0 (the CPU build where one is on disk); any looser
+# request would let pip pull a multi-GB CUDA build. The project's own range admits 2.13.0, so the
+# second step installs nothing more for torch.
+set -euo pipefail
+venv="${1:-.venv}"
+extras="${2:-}"
+python3 -m venv "$venv"
+. "$venv/bin/activate"
+python -m pip install --quiet --upgrade pip
+python -m pip install --quiet "torch==2.13.0"
+if [ -n "$extras" ]; then
+  python -m pip install --quiet -e ".[${extras}]"
+else
+  python -m pip install --quiet -e .
+fi
+python -c "import torch, mujoco, crossbfm; print('crossbfm', crossbfm.__version__, '| torch', torch.__version__, '| mujoco', mujoco.__version__)"
