@@ -11,8 +11,6 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
-
 TESTS_DIR = Path(__file__).parent
 GRAPH = "toy_stages:STAGES"
 

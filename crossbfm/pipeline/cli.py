@@ -173,6 +173,10 @@ def config(workspace: Workspace = DEFAULT_WORKSPACE, config: ConfigFile = None, 
     print(params_to_toml(_open(workspace, config, set_, graph).params))
 
 
+# extension commands: each feature module exposes register(app) adding its commands
+# (one import + call per module, e.g. `from crossbfm.viewer.cli import register as _view; _view(app)`)
+
+
 def main() -> None:
     try:
         app(standalone_mode=False)
