@@ -168,3 +168,59 @@ def quat_slerp(q0: np.ndarray, q1: np.ndarray, fraction: np.ndarray) -> np.ndarr
     w0 = np.where(nearly_equal, 1.0 - fraction, np.sin((1.0 - fraction) * theta) / safe_sin)
     w1 = np.where(nearly_equal, fraction, np.sin(fraction * theta) / safe_sin)
     return quat_normalize(w0 * q0 + w1 * q1)
+
+
+def matrix_to_rotvec(m: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) [rad] (axis * angle, angle in [0, pi)) of rotation matrices (..., 3, 3).
+
+    Uses the skew part and the trace (no branch on the quaternion), so it is cheap enough for an
+    IK inner loop; accurate for every angle short of exactly pi.
+    """
+    skew = 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1)
+    sin_angle = np.linalg.norm(skew, axis=-1, keepdims=True)
+    cos_angle = 0.5 * (m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2] - 1.0)[..., None]
+    angle = np.arctan2(sin_angle, cos_angle)
+    scale = np.where(sin_angle > 1e-12, angle / np.maximum(sin_angle, 1e-12), 1.0)
+    return skew * scale
+
+
+
+# Hamilton product by components: output k = sum of sign * p[i] * q[j] over these (sign, i, j).
+_HAMILTON_TERMS = (
+    ((1, 0, 0), (-1, 1, 1), (-1, 2, 2), (-1, 3, 3)),
+    ((1, 0, 1), (1, 1, 0), (1, 2, 3), (-1, 3, 2)),
+    ((1, 0, 2), (-1, 1, 3), (1, 2, 0), (1, 3, 1)),
+    ((1, 0, 3), (1, 1, 2), (-1, 2, 1), (1, 3, 0)),
+)
+
+
+def _quat_mul_planes(p: list, q: list) -> list:
+    """``quat_mul`` on lists of 4 component arrays, where ``None`` is an exactly-zero component."""
+    out = []
+    for terms in _HAMILTON_TERMS:
+        acc = None
+        for sign, i, j in terms:
+            if p[i] is None or q[j] is None:
+                continue
+            term = p[i] * q[j]
+            acc = (term if sign > 0 else -term) if acc is None else (acc + term if sign > 0 else acc - term)
+        out.append(acc)
+    return out
+
+
+def quat_from_intrinsic_axes(angles_rad: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """Quaternions (..., 4) of intrinsic rotations by ``angles_rad[..., i]`` about unit ``axes[i]`` (k, 3).
+
+    ``R = R(axes[0], a0) @ R(axes[1], a1) @ ...`` -- BVH channel order, with the axes already
+    expressed in the target frame. Works on component planes and skips zero axis components, so
+    coordinate axes (the usual case) cost a few multiplies per element: fast enough for decoding
+    whole motion files.
+    """
+    axes = np.asarray(axes, dtype=np.float64)
+    half = 0.5 * np.asarray(angles_rad, dtype=np.float64)
+    cos, sin = np.cos(half), np.sin(half)
+    q = None
+    for i, axis in enumerate(axes):
+        factor = [cos[..., i]] + [sin[..., i] * a if a != 0.0 else None for a in axis]
+        q = factor if q is None else _quat_mul_planes(q, factor)
+    return np.stack([np.zeros_like(q[0]) if c is None else c for c in q], axis=-1)

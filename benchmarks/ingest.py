@@ -1,0 +1,141 @@
+"""Ingest throughput on real LAFAN1 clips: parse, FK and MCAP write [frames/s], against the ``bvh`` package.
+
+    python benchmarks/ingest.py [--dir ../shared/data/lafan1] [--repeat 3] [--json FILE]
+
+Every step runs on one core in this process, best of ``--repeat`` runs per clip; rates are given
+per CPU second of this process (the per-core figure, robust to other load on a shared machine)
+and per wall second. The peer is
+the PyPI ``bvh`` package (0.3) doing the same parse: building its tree and turning every frame's
+values into a float array (it does no FK, so the ratio is generous to it). Targets (issue 3):
+parse + FK >= 100k frames/s per core and >= 5x the ``bvh`` package. The machine's load average
+is printed because timings on a shared machine move with it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from crossbfm.datasets.bvh import bvh_to_motion, parse_bvh
+from crossbfm.datasets.catalog import ClipInfo
+from crossbfm.datasets.human_mcap import write_human_motion
+from crossbfm.paths import shared_dir
+
+LAFAN1_TOTAL_FRAMES = 496_672
+
+
+def _best(fn, repeat: int) -> tuple[float, float, object]:
+    """Best wall time, best CPU time of this process [s], and the result."""
+    wall, cpu, result = float("inf"), float("inf"), None
+    for _ in range(repeat):
+        start_wall, start_cpu = time.perf_counter(), time.process_time()
+        result = fn()
+        wall = min(wall, time.perf_counter() - start_wall)
+        cpu = min(cpu, time.process_time() - start_cpu)
+    return wall, cpu, result
+
+
+def _bvh_package_parse(raw: bytes) -> np.ndarray:
+    import bvh
+
+    return np.array(bvh.Bvh(raw.decode()).frames, dtype=np.float64)
+
+
+def run(folder: Path, repeat: int) -> dict:
+    files = sorted(folder.glob("*.bvh"))
+    if not files:
+        raise SystemExit(f"no BVH files in {folder}")
+    steps = ("parse", "fk", "mcap_write", "bvh_package_parse")
+    wall = dict.fromkeys(steps, 0.0)
+    cpu = dict.fromkeys(steps, 0.0)
+    frames = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for path in files:
+            raw = path.read_bytes()
+            timings = {}
+            *timings["parse"], parsed = _best(lambda raw=raw, p=path: parse_bvh(raw, str(p)), repeat)
+            *timings["fk"], motion = _best(lambda b=parsed, p=path: bvh_to_motion(b, p.stem), repeat)
+            info = ClipInfo(
+                path.stem, "x", 1, 1, motion.fps, motion.num_frames, motion.duration_s, "lafan", path.name, ""
+            )
+            target = Path(tmp) / "human.mcap"
+            *timings["mcap_write"], _ = _best(lambda m=motion, i=info, t=target: write_human_motion(t, m, i), repeat)
+            *timings["bvh_package_parse"], peer = _best(lambda raw=raw: _bvh_package_parse(raw), repeat)
+            assert np.allclose(peer, parsed.values), path  # both parsed the same numbers
+            for step, (w, c) in timings.items():
+                wall[step] += w
+                cpu[step] += c
+            frames += motion.num_frames
+
+    def rates(seconds: dict) -> dict:
+        out = {k: frames / v for k, v in seconds.items()}
+        out["parse_fk"] = frames / (seconds["parse"] + seconds["fk"])
+        out["parse_fk_mcap"] = frames / (seconds["parse"] + seconds["fk"] + seconds["mcap_write"])
+        return out
+
+    fps_cpu, fps_wall = rates(cpu), rates(wall)
+    return {
+        "clips": len(files),
+        "frames": frames,
+        "repeat": repeat,
+        "load_average_1min": os.getloadavg()[0],
+        "cpu_count": os.cpu_count(),
+        "cpu_seconds": cpu,
+        "wall_seconds": wall,
+        "frames_per_cpu_s": fps_cpu,
+        "frames_per_wall_s": fps_wall,
+        "ratio_parse_fk_vs_bvh_package": fps_cpu["parse_fk"] / fps_cpu["bvh_package_parse"],
+        "ratio_parse_vs_bvh_package": fps_cpu["parse"] / fps_cpu["bvh_package_parse"],
+        "lafan1_full_parse_fk_mcap_s_on_2_cores": LAFAN1_TOTAL_FRAMES / (2 * fps_cpu["parse_fk_mcap"]),
+    }
+
+
+def print_table(result: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    fps, fps_wall = result["frames_per_cpu_s"], result["frames_per_wall_s"]
+    peer = fps["bvh_package_parse"]
+    table = Table(
+        title=f"ingest on {result['clips']} LAFAN1 clips, {result['frames']} frames, one core "
+        f"(load avg {result['load_average_1min']:.1f} on {result['cpu_count']} cpus)"
+    )
+    for column in ("step", "frames / CPU s", "vs bvh package", "frames / wall s"):
+        table.add_column(column, justify="right" if column != "step" else "left")
+    rows = [
+        ("crossbfm parse", "parse"),
+        ("crossbfm FK (Euler -> quats, Z-up world)", "fk"),
+        ("crossbfm parse + FK", "parse_fk"),
+        ("crossbfm MCAP write", "mcap_write"),
+        ("crossbfm parse + FK + MCAP", "parse_fk_mcap"),
+        ("bvh 0.3 parse (peer)", "bvh_package_parse"),
+    ]
+    for name, key in rows:
+        table.add_row(name, f"{fps[key]:,.0f}", f"{fps[key] / peer:.1f}x", f"{fps_wall[key]:,.0f}")
+    Console().print(table)
+    Console().print(
+        f"full LAFAN1 ({LAFAN1_TOTAL_FRAMES:,} frames) parse + FK + MCAP on 2 cores: "
+        f"~{result['lafan1_full_parse_fk_mcap_s_on_2_cores']:.1f} s"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dir", type=Path, default=shared_dir() / "data" / "lafan1")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
+    args = parser.parse_args()
+    result = run(args.dir, args.repeat)
+    print_table(result)
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

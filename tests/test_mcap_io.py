@@ -1,0 +1,179 @@
+"""The generic MCAP layer: round trips, indexed time ranges, self-description, determinism, corruption."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from crossbfm.datasets.human_mcap import HUMAN_FRAME
+from crossbfm.datasets.mcap_io import Field, McapReader, McapWriter, MessageType
+from crossbfm.errors import InputError
+
+LATENT = MessageType(
+    "crossbfm.test.LatentFrame",
+    (
+        Field("frame", "int64"),
+        Field("z", "float", repeated=True),
+        Field("qpos", "double", repeated=True),
+        Field("robot", "string"),
+    ),
+)
+NUM = 600
+FPS = 50.0
+
+
+def _write(path: Path, chunk_size: int = 1 << 14) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(3)
+    data = {
+        "frame": np.arange(NUM),
+        "z": rng.normal(size=(NUM, 256)).astype(np.float32),
+        "qpos": rng.normal(size=(NUM, 36)),
+    }
+    with McapWriter(path, chunk_size=chunk_size) as out:
+        out.add_channel("/latent", LATENT, {"robot": "g1"})
+        out.add_channel("/other", LATENT)
+        out.write_frames("/latent", np.round(data["frame"] * 1e9 / FPS).astype(np.int64), **data)
+        out.write("/other", 5, {"frame": 7, "robot": "h1", "qpos": [1.0, 2.0]})
+        out.add_metadata("clip", {"name": "walk1_subject1", "fps": "50"})
+        out.add_attachment("notes.txt", b"hello", "text/plain")
+    return data
+
+
+def test_round_trip_and_records(tmp_path: Path):
+    path = tmp_path / "a.mcap"
+    data = _write(path)
+    with McapReader(path) as mcap_in:
+        assert mcap_in.topics == {"/latent": "crossbfm.test.LatentFrame", "/other": "crossbfm.test.LatentFrame"}
+        assert mcap_in.message_count("/latent") == NUM
+        assert mcap_in.channel_metadata("/latent") == {"robot": "g1"}
+        arrays = mcap_in.read_arrays("/latent")
+        assert np.array_equal(arrays["frame"], data["frame"])
+        assert np.array_equal(arrays["z"].astype(np.float32), data["z"])
+        assert np.array_equal(arrays["qpos"], data["qpos"])
+        other = list(mcap_in.iter_messages("/other"))
+        assert other[0][0] == 5 and other[0][1].robot == "h1" and list(other[0][1].qpos) == [1.0, 2.0]
+        assert mcap_in.metadata("clip") == {"fps": "50", "name": "walk1_subject1"}
+        assert mcap_in.attachment("notes.txt") == b"hello"
+        with pytest.raises(InputError, match="no channel '/missing'.*'/latent'"):
+            mcap_in.read_arrays("/missing")
+        with pytest.raises(InputError, match="no metadata record 'nope'"):
+            mcap_in.metadata("nope")
+
+
+def test_time_range_reads_only_needed_chunks(tmp_path: Path):
+    path = tmp_path / "a.mcap"
+    _write(path)
+    with McapReader(path) as mcap_in:
+        start_ns, end_ns = round(2.0 * 1e9), round(3.0 * 1e9)
+        arrays = mcap_in.read_arrays("/latent", start_ns, end_ns, fields=("frame",))
+        assert list(arrays) == ["log_time_ns", "frame"]
+        assert arrays["frame"][0] == 100 and arrays["frame"][-1] == 149  # [start, end)
+        chunks = mcap_in._summary.chunk_indexes
+        assert len(chunks) > 10
+        overlapping = [c for c in chunks if c.message_start_time < end_ns and c.message_end_time >= start_ns]
+        assert len(overlapping) < len(chunks) / 3  # the index really narrows the read
+
+
+def test_deterministic_bytes(tmp_path: Path):
+    _write(tmp_path / "a.mcap")
+    _write(tmp_path / "b.mcap")
+    assert (tmp_path / "a.mcap").read_bytes() == (tmp_path / "b.mcap").read_bytes()
+    assert b"crossbfm" in (tmp_path / "a.mcap").read_bytes()[:64]  # fixed library string, no version
+
+
+def test_decodes_without_our_types(tmp_path: Path):
+    """A reader that knows only the file: the schema record's FileDescriptorSet is enough."""
+    from google.protobuf import descriptor_pb2
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    path = tmp_path / "a.mcap"
+    data = _write(path)
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        schema, _, _, message = next(iter(reader.iter_decoded_messages(topics=["/latent"])))
+        assert schema.encoding == "protobuf" and schema.name == "crossbfm.test.LatentFrame"
+        descriptors = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+        assert [f.name for f in descriptors.file[0].message_type[0].field] == ["frame", "z", "qpos", "robot"]
+        assert np.allclose(list(message.qpos), data["qpos"][0])
+
+
+def test_proto_text_next_to_module_is_in_sync():
+    proto = Path(__file__).parents[1] / "crossbfm" / "datasets" / "human_motion.proto"
+    assert proto.read_text().split("\n", 1)[1] == HUMAN_FRAME.proto_text()
+    assert "repeated double joint_pos_w = 5;" in HUMAN_FRAME.proto_text()
+
+
+def test_failed_write_leaves_no_file(tmp_path: Path):
+    path = tmp_path / "a.mcap"
+    with pytest.raises(ValueError, match="no channel '/nope'"), McapWriter(path) as out:
+        out.add_channel("/latent", LATENT)
+        out.write("/nope", 0, {})
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(ValueError, match="has no fields"):
+        LATENT.make(unknown=1)
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "flip"])
+def test_corrupt_file_raises_input_error(tmp_path: Path, damage: str):
+    path = tmp_path / "a.mcap"
+    _write(path)
+    raw = bytearray(path.read_bytes())
+    if damage == "truncate":
+        raw = raw[: len(raw) // 2]
+    elif damage == "garbage":
+        raw = bytearray(b"not an mcap file at all" * 10)
+    else:
+        raw[len(raw) // 3 : len(raw) // 3 + 64] = bytes(64)  # zero a stretch inside a compressed chunk
+    path.write_bytes(bytes(raw))
+    with pytest.raises(InputError, match="a.mcap"):
+        with McapReader(path) as mcap_in:
+            mcap_in.read_arrays("/latent")
+
+
+def test_fast_row_encoder_matches_protobuf_serializer():
+    from crossbfm.datasets.mcap_io import encode_rows
+
+    kinds = MessageType(
+        "crossbfm.test.Kinds",
+        (
+            Field("frame", "int64"),
+            Field("t", "double"),
+            Field("z", "float", repeated=True),
+            Field("q", "double", repeated=True),
+            Field("flag", "bool"),
+            Field("count", "uint32"),
+            Field("f", "float"),
+        ),
+    )
+    rng = np.random.default_rng(0)
+    n = 40
+    arrays = {
+        "frame": np.r_[0, -5, 3, 2**40, np.arange(n - 4)],
+        "t": np.r_[0.0, -0.0, rng.normal(size=n - 2)],
+        "z": rng.normal(size=(n, 5)),
+        "q": np.r_[np.zeros((1, 3)), rng.normal(size=(n - 1, 3))],
+        "flag": np.arange(n) % 2 == 0,
+        "count": np.arange(n),
+        "f": np.r_[0.0, rng.normal(size=n - 1)],
+    }
+    encoded = encode_rows(kinds, n, arrays)
+    for i in range(n):
+        reference = kinds.make(**{k: v[i] for k, v in arrays.items()}).SerializeToString(deterministic=True)
+        assert encoded[i] == reference, i
+    assert encode_rows(LATENT, 1, {"robot": np.array(["g1"])}) is None  # strings take the protobuf path
+
+
+def test_read_arrays_field_selection(tmp_path: Path):
+    path = tmp_path / "a.mcap"
+    _write(path)
+    with McapReader(path) as mcap_in:
+        times = mcap_in.read_arrays("/latent", fields=())
+        assert list(times) == ["log_time_ns"] and len(times["log_time_ns"]) == NUM
+        assert np.array_equal(times["log_time_ns"], mcap_in.read_arrays("/latent")["log_time_ns"])
+        empty = mcap_in.read_arrays("/latent", start_ns=10**15, fields=("qpos",))
+        assert empty["qpos"].shape == (0,) and empty["log_time_ns"].shape == (0,)
+        with pytest.raises(InputError, match=r"no fields \['nope'\]"):
+            mcap_in.read_arrays("/latent", fields=("qpos", "nope"))
