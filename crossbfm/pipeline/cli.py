@@ -129,8 +129,18 @@ def show(
 
 
 @app.command()
-def verify(workspace: Workspace = DEFAULT_WORKSPACE, graph: Graph = None) -> None:
-    """Re-hash every stored output against its manifest; exit 4 naming each damaged file."""
+def verify(
+    manifest: Annotated[Path | None, typer.Argument(help="A release manifest (OUT/manifests/NAME.json): check that release instead of the store.")] = None,
+    release_dir: Annotated[Path | None, typer.Option("--dir", help="The release folder the manifest describes (default: OUT/NAME).")] = None,
+    workspace: Workspace = DEFAULT_WORKSPACE,
+    graph: Graph = None,
+) -> None:
+    """Re-hash every stored output (or a release, given its manifest) against its manifest; exit 4 naming each damaged file."""
+    if manifest is not None:
+        from crossbfm.release.cli import verify_release_command
+
+        verify_release_command(manifest, release_dir)
+        return
     problems = _open(workspace, None, None, graph).verify()
     if not problems:
         _console().print("all outputs match their manifests")
@@ -175,6 +185,9 @@ def config(workspace: Workspace = DEFAULT_WORKSPACE, config: ConfigFile = None, 
 
 # extension commands: each feature module exposes register(app) adding its commands
 # (one import + call per module, e.g. `from crossbfm.viewer.cli import register as _view; _view(app)`)
+from crossbfm.viewer.cli import register as _view; _view(app)  # noqa: E402, E702, I001
+from crossbfm.release.cli import register as _release; _release(app)  # noqa: E402, E702, I001
+from crossbfm.sweeps.cli import register as _sweeps; _sweeps(app)  # noqa: E402, E702, I001
 
 
 def main() -> None:

@@ -96,6 +96,7 @@ class Pipeline:
         if name not in self._components:
             base = self._stage_base(name)
             base["inputs"] = {dep: self.key(dep) for dep in self.graph[name].inputs}
+            base["fingerprint"] = dict(self.graph[name]().fingerprint(self.params[name]))
             self._components[name] = base
         return self._components[name]
 
@@ -351,7 +352,8 @@ class Pipeline:
         return problems
 
     def gc(self, dry_run: bool = False, wait: bool = False) -> list[Path]:
-        """Drop store entries and units the current configuration does not reference."""
+        """Drop store entries and units the current configuration does not reference, and the
+        resumable state of interrupted units."""
         keep_entries = {(n, self.key(n)) for n in self.graph.names}
         keep_units: set[tuple[str, str]] = set()
         for stage, key in keep_entries:
@@ -370,6 +372,8 @@ class Pipeline:
                 for key in self.store.unit_keys(stage):
                     if (stage, key) not in keep_units:
                         removed.append(self.store.unit_dir(stage, key))
+                # resumable state of interrupted units whose key the configuration no longer has
+                removed.extend(self.store.scratch_dir(stage, key) for key in self.store.scratch_keys(stage))
             if not dry_run:
                 for path in removed:
                     self.store.discard(path)
@@ -390,6 +394,9 @@ def explain_change(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
         before, after = old.get("libraries", {}).get(lib), new.get("libraries", {}).get(lib)
         if before != after:
             reasons.append(f"library {lib}: {before} -> {after}")
+    for part in sorted(set(old.get("fingerprint", {})) | set(new.get("fingerprint", {}))):
+        if old.get("fingerprint", {}).get(part) != new.get("fingerprint", {}).get(part):
+            reasons.append(f"{part} changed")
     for dep in sorted(set(old.get("inputs", {})) | set(new.get("inputs", {}))):
         if old.get("inputs", {}).get(dep) != new.get("inputs", {}).get(dep):
             reasons.append(f"input {dep} changed")

@@ -9,8 +9,10 @@ function over a shared filesystem workspace.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import os
+import shutil
 import time
 import traceback
 from collections.abc import Iterator, Sequence
@@ -58,7 +60,9 @@ def execute_unit(task: UnitTask) -> UnitOutcome:
     start = time.perf_counter()
     try:
         stage = load_stage(task.stage_path)
-        metrics = dict(stage.run_unit(task.context, task.spec, tmp_dir) or {})
+        scratch_dir = store.scratch_dir(stage.name, task.key)
+        context = dataclasses.replace(task.context, scratch_dir=scratch_dir)
+        metrics = dict(stage.run_unit(context, task.spec, tmp_dir) or {})
         try:
             canonical_json(metrics)
         except (TypeError, ValueError) as exc:
@@ -73,6 +77,7 @@ def execute_unit(task: UnitTask) -> UnitOutcome:
             "run": {**host_info(), "seconds": round(seconds, 3), "finished": utc_now()},
         }
         store.publish(tmp_dir, store.unit_dir(stage.name, task.key), UNIT_RECORD_NAME, record)
+        shutil.rmtree(scratch_dir, ignore_errors=True)
         return UnitOutcome(task, store.read_unit(stage.name, task.key))
     except CrossBFMError as exc:
         store.discard(tmp_dir)

@@ -137,6 +137,10 @@ class StageContext:
     workspace: Path
     shared_dir: Path | None = None
     """Folder of the stage's shared unit (see :meth:`Stage.shared_unit`) once it is built."""
+    scratch_dir: Path | None = None
+    """While a unit runs: a folder (not yet created) named by the unit's key that survives an
+    interrupted attempt and is deleted once the unit is published. Long units keep resumable
+    checkpoints there; a changed key (parameters, code, inputs) never resumes a stale one."""
 
     def input(self, stage: str) -> StageEntry:
         try:
@@ -171,6 +175,12 @@ class Stage:
 
     def validate(self, ctx: StageContext) -> None:
         """Check everything that can be checked before work starts (raise ``CrossBFMError``)."""
+
+    def fingerprint(self, params: Params) -> Mapping[str, JSONValue]:
+        """Content outside parameters and code that decides results (robot configs, model files,
+        which robots resolve); it enters the stage key. Computed without upstream entries, on every
+        plan, so keep it cheap. Per-unit parts belong in :attr:`UnitSpec.fingerprint` too."""
+        return {}
 
     def shared_unit(self, ctx: StageContext) -> UnitSpec | None:
         """Optional unit built before all others (a trained model, a normaliser...).

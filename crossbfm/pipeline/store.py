@@ -6,6 +6,7 @@ Layout (``<workspace>`` defaults to ``./.crossbfm``)::
     <workspace>/lock                        held (flock) by the run that writes; names its holder
     <workspace>/store/<stage>/<key>/        a published stage entry: manifest.json + stage-level files
     <workspace>/store/<stage>/units/<key>/  a published unit: unit.json + the files it wrote
+    <workspace>/store/<stage>/scratch/<key>/ a running unit's resumable state (removed once published)
     <workspace>/store/<stage>/latest.json   components of the last entry built (for `status` reasons)
     <workspace>/store/tmp/                  work in progress; never read, cleared by the next run
 
@@ -136,6 +137,9 @@ class Store:
     def unit_dir(self, stage: str, key: str) -> Path:
         return self.root / stage / "units" / key
 
+    def scratch_dir(self, stage: str, key: str) -> Path:
+        return self.root / stage / "scratch" / key
+
     def latest_path(self, stage: str) -> Path:
         return self.root / stage / "latest.json"
 
@@ -212,7 +216,11 @@ class Store:
         folder = self.root / stage
         if not folder.exists():
             return []
-        return sorted(p.name for p in folder.iterdir() if p.is_dir() and p.name != "units")
+        return sorted(p.name for p in folder.iterdir() if p.is_dir() and p.name not in ("units", "scratch"))
+
+    def scratch_keys(self, stage: str) -> list[str]:
+        folder = self.root / stage / "scratch"
+        return sorted(p.name for p in folder.iterdir()) if folder.exists() else []
 
     def unit_keys(self, stage: str) -> list[str]:
         folder = self.root / stage / "units"

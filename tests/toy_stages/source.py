@@ -44,6 +44,8 @@ class SourceStage(Stage):
         ]
 
     def run_unit(self, ctx, unit, out_dir):
+        ctx.scratch_dir.mkdir(parents=True, exist_ok=True)  # resumable state, as a long unit keeps
+        (ctx.scratch_dir / "started").write_text(unit.name)
         time.sleep(ctx.params.sleep_s)
         if unit.fingerprint["fails"]:
             raise InputError(f"{unit.name}: bad input at frame 7")

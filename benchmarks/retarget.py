@@ -1,0 +1,239 @@
+"""Retargeting benchmark: frames/s per core and quality, CrossBFM (mink, placo) beside GMR's approach.
+
+    python benchmarks/retarget.py [--robots g1 t1 n1] [--clips ...] [--frames N] [--json FILE]
+
+Needs ../shared (LAFAN1 clips, the G1 reference output and the Fourier N1 model; set
+``CROSSBFM_SHARED`` elsewhere). Run it alone on the machine, single-threaded BLAS
+(``OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1``): frames/s are IK frames per CPU second of this
+process (``time.process_time``), so they are per core.
+
+The peer, "GMR" (General Motion Retargeting, Ze et al. 2025), is GMR's solver loop rebuilt
+here on the same targets: one ``mink.FrameTask`` per body pair, ``mink.solve_ik`` with daqp,
+damping 0.5, ``dt`` = the model timestep, configuration limits only, and its two-stage loop per
+frame (stage 1: orientations + root position, stage 2: everything), each stage iterating while
+the task error drops by more than 1e-3, up to 10 times. Its ground handling is GMR's: one
+constant height offset for the clip (the first frame's lowest point on the floor); CrossBFM's
+per-frame ground handling is not applied to it. Joint MAE is against ``g1_reference`` (another
+retargeter's G1 output), for the clips that have one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import mink
+import mujoco
+import numpy as np
+
+from crossbfm.datasets.bvh import load_bvh
+from crossbfm.paths import shared_dir
+from crossbfm.retarget.base import IKSettings
+from crossbfm.retarget.compare import joint_mae_rad, read_reference_csv
+from crossbfm.retarget.metrics import FLOATING_M, PENETRATION_M
+from crossbfm.retarget.retargeter import retarget_clip
+from crossbfm.robots import compile_robot
+from crossbfm.robots.model import RobotModel
+from crossbfm.rotations import matrix_to_quat
+
+CLIPS = ("dance1_subject1", "walk4_subject1", "fallAndGetUp1_subject1", "obstacles1_subject1")
+ROBOTS = ("g1", "t1", "n1")
+METHODS = ("crossbfm-mink", "crossbfm-placo", "gmr-mink")
+COLUMNS = (
+    ("fps", "frames/s", "{:.0f}"),
+    ("key_body_error_mean_m", "key err cm", "{:.1f}"),
+    ("key_body_error_max_m", "key max cm", "{:.1f}"),
+    ("joint_limit_violations", "limit viol", "{:d}"),
+    ("lowest_point_m", "lowest cm", "{:.1f}"),
+    ("penetration_frames_share", "below -1cm %", "{:.1f}"),
+    ("floating_frames_share", "floating %", "{:.1f}"),
+    ("foot_skating_m_s", "skate m/s", "{:.3f}"),
+    ("self_contacts_per_frame", "self-cont/fr", "{:.2f}"),
+    ("ik_iterations_mean", "iters/fr", "{:.1f}"),
+    ("joint_mae_rad", "MAE ref rad", "{:.3f}"),
+)
+CM_KEYS = ("key_body_error_mean_m", "key_body_error_max_m", "lowest_point_m")
+PERCENT_KEYS = ("penetration_frames_share", "floating_frames_share")
+
+
+def _with_sites(robot: RobotModel) -> tuple[object, list[tuple[str, str]]]:
+    """The robot model with a site on every IK point (mink FrameTask frames), and (frame, type)."""
+    spec = mujoco.MjSpec.from_file(str(robot.config.mjcf_path))
+    frames = []
+    for k, pair in enumerate(robot.config.ik_pairs):
+        if np.any(robot.ik_offsets_m[k]):
+            spec.body(pair.point.body).add_site(name=f"gmr_point_{k}", pos=robot.ik_offsets_m[k].tolist())
+            frames.append((f"gmr_point_{k}", "site"))
+        else:
+            frames.append((pair.point.body, "body"))
+    return spec.compile(), frames
+
+
+class GMRBackend:
+    """GMR's per-frame loop (see the module docstring), on CrossBFM's targets."""
+
+    MAX_ITERATIONS = 10
+    ERROR_DROP = 1e-3
+    DAMPING = 0.5
+
+    def __init__(self, robot: RobotModel) -> None:
+        model, frames = _with_sites(robot)
+        self.configuration = mink.Configuration(model)
+        self.dt_s = model.opt.timestep
+        self.limits = [mink.ConfigurationLimit(model)]
+        pairs = robot.config.ik_pairs
+        root = [p.point.body == robot.config.root_body for p in pairs]
+        self.tasks_all = [
+            mink.FrameTask(name, kind, position_cost=p.position_weight, orientation_cost=p.orientation_weight, lm_damping=1.0)
+            for (name, kind), p in zip(frames, pairs, strict=True)
+        ]
+        self.stage1 = [
+            mink.FrameTask(name, kind, position_cost=p.position_weight if is_root else 0.0,
+                           orientation_cost=p.orientation_weight, lm_damping=1.0)
+            for (name, kind), p, is_root in zip(frames, pairs, root, strict=True)
+            if p.orientation_weight > 0 or is_root
+        ]
+        self.stage1_index = [k for k, p in enumerate(pairs) if p.orientation_weight > 0 or root[k]]
+
+    def reset(self, qpos: np.ndarray) -> None:
+        self.configuration.update(np.array(qpos, dtype=np.float64))
+
+    def _error(self, tasks) -> float:
+        return float(np.linalg.norm(np.concatenate([t.compute_error(self.configuration) for t in tasks])))
+
+    def _stage(self, tasks) -> int:
+        def step():
+            velocity = mink.solve_ik(self.configuration, tasks, self.dt_s, "daqp", self.DAMPING, limits=self.limits)
+            self.configuration.integrate_inplace(velocity, self.dt_s)
+
+        current = self._error(tasks)
+        step()
+        following = self._error(tasks)
+        iterations = 1
+        while current - following > self.ERROR_DROP and iterations < self.MAX_ITERATIONS:
+            current = following
+            step()
+            following = self._error(tasks)
+            iterations += 1
+        return iterations
+
+    def solve(self, pos_w: np.ndarray, rot_w: np.ndarray) -> tuple[np.ndarray, int]:
+        for k, task in enumerate(self.tasks_all):
+            task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(matrix_to_quat(rot_w[k])), pos_w[k]))
+        for task, k in zip(self.stage1, self.stage1_index, strict=True):
+            task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(matrix_to_quat(rot_w[k])), pos_w[k]))
+        used = self._stage(self.stage1) + self._stage(self.tasks_all)
+        return self.configuration.q.copy(), used
+
+
+def _gmr_ground(result) -> dict[str, float]:
+    """GMR's ground: one constant offset (first frame's lowest point on the floor)."""
+    lowest = result.lowest_before_ground_m - result.lowest_before_ground_m[0]
+    contact = result.human_foot_contact.any(axis=1)
+    return {
+        "lowest_point_m": float(lowest.min()),
+        "penetration_frames_share": float(np.mean(lowest < PENETRATION_M)),
+        "floating_frames_share": float(np.mean(contact & (lowest > FLOATING_M))),
+    }
+
+
+def run_one(method: str, robot: RobotModel, human, reference: np.ndarray | None) -> dict:
+    if method == "gmr-mink":
+        result = retarget_clip(human, robot, backend=GMRBackend(robot))
+        metrics = {**result.metrics, **_gmr_ground(result)}
+    else:
+        result = retarget_clip(human, robot, backend=method.removeprefix("crossbfm-"), settings=IKSettings())
+        metrics = dict(result.metrics)
+    metrics["fps"] = human.num_frames / result.timings_s["ik_cpu_s"]
+    metrics["fps_wall"] = human.num_frames / result.timings_s["ik_s"]
+    metrics["fps_end_to_end"] = human.num_frames / result.timings_s["total_s"]
+    if reference is not None:
+        metrics["joint_mae_rad"] = joint_mae_rad(result.motion.joint_pos_rad, reference[:, 7:])
+    return metrics
+
+
+def _mean(rows: list[dict], key: str) -> float | None:
+    values = [r[key] for r in rows if key in r]
+    if not values:
+        return None
+    if key == "lowest_point_m":
+        return min(values)
+    if key in ("joint_limit_violations",):
+        return int(sum(values))
+    if key in ("fps", "fps_wall", "fps_end_to_end"):  # frames over time, summed
+        return sum(r["frames"] for r in rows) / sum(r["frames"] / r[key] for r in rows)
+    if key == "key_body_error_max_m":
+        return max(values)
+    return sum(r[key] * r["frames"] for r in rows if key in r) / sum(r["frames"] for r in rows if key in r)
+
+
+def _cell(key: str, fmt: str, value) -> str:
+    if value is None:
+        return "-"
+    if key in CM_KEYS:
+        value = 100 * value
+    if key in PERCENT_KEYS:
+        value = 100 * value
+    return fmt.format(value)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--robots", nargs="+", default=list(ROBOTS))
+    parser.add_argument("--clips", nargs="+", default=list(CLIPS))
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--frames", type=int, default=0, help="first N frames of each clip (0: whole clips)")
+    parser.add_argument("--json", type=Path, help="also write every figure to this file")
+    args = parser.parse_args(argv)
+
+    shared = shared_dir()
+    import os
+
+    os.environ.setdefault("CROSSBFM_ROBOT_PATH", str(shared / "menagerie"))
+    humans = {}
+    for clip in args.clips:
+        human = load_bvh(shared / "data" / "lafan1" / f"{clip}.bvh")
+        humans[clip] = human.slice_frames(0, args.frames) if args.frames else human
+    results: dict[str, dict[str, dict[str, dict]]] = {}
+    for robot_name in args.robots:
+        robot = compile_robot(robot_name)
+        for clip, human in humans.items():
+            ref_path = shared / "data" / "g1_reference" / f"{clip}.csv"
+            reference = read_reference_csv(ref_path, robot.model.nq) if robot_name == "g1" and ref_path.is_file() else None
+            for method in args.methods:
+                started = time.perf_counter()
+                metrics = run_one(method, robot, human, reference)
+                results.setdefault(robot_name, {}).setdefault(method, {})[clip] = metrics
+                print(f"  {robot_name:4s} {method:15s} {clip:24s} {metrics['fps']:7.0f} frames/s  "
+                      f"({time.perf_counter() - started:.1f} s)", file=sys.stderr, flush=True)
+
+    header = ["robot", "method"] + [title for _, title, _ in COLUMNS]
+    lines = [header]
+    summary = {}
+    for robot_name, per_method in results.items():
+        for method, per_clip in per_method.items():
+            rows = list(per_clip.values())
+            agg = {key: _mean(rows, key) for key, _, _ in COLUMNS}
+            agg.update({k: _mean(rows, k) for k in ("fps_wall", "fps_end_to_end")})
+            summary.setdefault(robot_name, {})[method] = agg
+            lines.append([robot_name, method] + [_cell(k, f, agg[k]) for k, _, f in COLUMNS])
+        peer = summary[robot_name].get("gmr-mink")
+        ours = summary[robot_name].get("crossbfm-mink")
+        if peer and ours:
+            lines.append([robot_name, "speed ratio", f"{ours['fps'] / peer['fps']:.1f}x"] + [""] * (len(COLUMNS) - 1))
+    widths = [max(len(row[i]) for row in lines) for i in range(len(header))]
+    for row in lines:
+        print("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)))
+    print(f"\nclips: {', '.join(args.clips)}; frames per clip: {args.frames or 'all'}; "
+          f"frames/s = IK frames per CPU-second of one process")
+    if args.json:
+        args.json.write_text(json.dumps({"clips": args.clips, "frames": args.frames, "summary": summary,
+                                         "per_clip": results}, indent=1, sort_keys=True) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,17 @@
+"""Human -> robot retargeting: one task definition, two IK backends (mink, placo), ground, metrics.
+
+Public API::
+
+    from crossbfm.retarget import retarget_clip, IKSettings, GroundSettings
+    result = retarget_clip(human_motion, compile_robot("g1"), backend="mink")
+    result.motion    # crossbfm.datasets.robot_motion.RobotMotion on the human timeline
+    result.metrics   # quality metrics (crossbfm.retarget.metrics)
+
+Heavy libraries (mujoco, mink, placo) load when a backend is built, not on import.
+"""
+
+from crossbfm.retarget.base import IKSettings
+from crossbfm.retarget.ground import GroundSettings
+from crossbfm.retarget.retargeter import BACKENDS, RetargetResult, retarget_clip
+
+__all__ = ["BACKENDS", "GroundSettings", "IKSettings", "RetargetResult", "retarget_clip"]

@@ -1,0 +1,130 @@
+"""The placo backend: the same task definition (:mod:`crossbfm.retarget.base`) solved by placo.
+
+placo (pinocchio) reads the robot's MJCF directly. The model handed to it is a kinematic copy
+made with ``mujoco.MjSpec``: geoms, meshes and textures are dropped (IK needs none of them) and
+every IK point becomes a uniquely named site, which pinocchio turns into a frame (a body
+name alone can be ambiguous: T1 has a joint and a body both called ``Waist``). Costs map as
+placo weight = mink cost squared (mink weights the residual, placo its square norm).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from crossbfm.errors import CrossBFMError
+from crossbfm.retarget.base import IKSettings
+from crossbfm.robots.model import RobotModel
+from crossbfm.rotations import matrix_to_quat, quat_to_matrix
+
+
+def kinematic_mjcf(robot: RobotModel) -> tuple[str, list[str]]:
+    """MJCF text of the robot without geometry, plus the frame name of every IK pair."""
+    import mujoco
+
+    spec = mujoco.MjSpec.from_file(str(robot.config.mjcf_path))
+    for collection in (spec.geoms, spec.meshes, spec.textures, spec.materials, spec.hfields):
+        for element in list(collection):
+            spec.delete(element)
+    frames = []
+    for k, pair in enumerate(robot.config.ik_pairs):
+        name = f"crossbfm_ik_point_{k}"
+        spec.body(pair.point.body).add_site(name=name, pos=robot.ik_offsets_m[k].tolist())
+        frames.append(name)
+    return spec.to_xml(), frames
+
+
+class PlacoBackend:
+    """Frame-by-frame differential IK with placo's ``KinematicsSolver``."""
+
+    def __init__(self, robot: RobotModel, settings: IKSettings, dt_s: float) -> None:
+        import placo
+
+        self.robot, self.settings, self.dt_s = robot, settings, dt_s
+        xml, frames = kinematic_mjcf(robot)
+        with tempfile.TemporaryDirectory() as folder:
+            path = Path(folder) / f"{robot.name}.xml"
+            path.write_text(xml)
+            self.wrapper = placo.RobotWrapper(str(path), placo.Flags.mjcf | placo.Flags.ignore_collisions)
+        for name in robot.joint_names:
+            self.wrapper.set_velocity_limit(name, robot.config.max_joint_speed_rad_s)
+        self.solver = placo.KinematicsSolver(self.wrapper)
+        self.solver.mask_fbase(False)
+        self.solver.enable_joint_limits(True)
+        self.position_tasks, self.orientation_tasks = [], []
+        for k, pair in enumerate(robot.config.ik_pairs):
+            position = orientation = None
+            if pair.position_weight > 0:
+                position = self.solver.add_position_task(frames[k], np.zeros(3))
+                position.configure(f"position_{k}", "soft", pair.position_weight**2)
+            if pair.orientation_weight > 0:
+                orientation = self.solver.add_orientation_task(frames[k], np.eye(3))
+                orientation.configure(f"orientation_{k}", "soft", pair.orientation_weight**2)
+            self.position_tasks.append(position)
+            self.orientation_tasks.append(orientation)
+        self.posture = self.solver.add_joints_task()
+        standing = dict(zip(robot.joint_names, robot.standing_qpos[robot.joint_qpos_adr].tolist(), strict=True))
+        self.posture.set_joints(standing)
+        self.posture.configure("posture", "soft", settings.posture_weight**2)
+        self.root_pair = np.array([p.point.body == robot.config.root_body for p in robot.config.ik_pairs])
+        self.first = True
+
+    def reset(self, qpos: np.ndarray) -> None:
+        transform = np.eye(4)
+        transform[:3, :3] = quat_to_matrix(np.asarray(qpos[3:7]))
+        transform[:3, 3] = qpos[:3]
+        self.wrapper.set_T_world_fbase(transform)
+        for name, adr in zip(self.robot.joint_names, self.robot.joint_qpos_adr, strict=True):
+            self.wrapper.set_joint(name, float(qpos[adr]))
+        self.wrapper.update_kinematics()
+        self.first = True
+
+    def _qpos(self) -> np.ndarray:
+        qpos = np.empty(self.robot.model.nq)
+        transform = self.wrapper.get_T_world_fbase()
+        qpos[:3] = transform[:3, 3]
+        qpos[3:7] = matrix_to_quat(transform[:3, :3])
+        for name, adr in zip(self.robot.joint_names, self.robot.joint_qpos_adr, strict=True):
+            qpos[adr] = self.wrapper.get_joint(name)
+        return qpos
+
+    def _iterate(self, iterations: int, dt_s: float, velocity_limits: bool) -> int:
+        self.solver.dt = dt_s
+        self.solver.enable_velocity_limits(velocity_limits)
+        previous = self.wrapper.state.q.copy()
+        for it in range(1, iterations + 1):
+            try:
+                self.solver.solve(True)
+            except RuntimeError as exc:
+                raise CrossBFMError(f"placo QP failed: {exc}") from exc
+            self.wrapper.update_kinematics()
+            q = self.wrapper.state.q
+            if np.max(np.abs(q[7:] - previous[7:])) < self.settings.tolerance_rad:
+                return it
+            previous = q.copy()
+        return iterations
+
+    def _set_weights(self, position_mask: np.ndarray | None) -> None:
+        for k, (task, pair) in enumerate(zip(self.position_tasks, self.robot.config.ik_pairs, strict=True)):
+            if task is not None:
+                on = position_mask is None or position_mask[k]
+                task.configure(f"position_{k}", "soft", pair.position_weight**2 if on else 0.0)
+
+    def solve(self, pos_w: np.ndarray, rot_w: np.ndarray) -> tuple[np.ndarray, int]:
+        for k in range(len(pos_w)):
+            if self.position_tasks[k] is not None:
+                self.position_tasks[k].target_world = pos_w[k]
+            if self.orientation_tasks[k] is not None:
+                self.orientation_tasks[k].R_world_frame = rot_w[k]
+        settings = self.settings
+        if self.first:
+            self.first = False
+            self._set_weights(self.root_pair)
+            used = self._iterate(settings.orientation_first_iterations, self.dt_s, False)
+            self._set_weights(None)
+            used += self._iterate(settings.first_frame_iterations, self.dt_s, False)
+        else:
+            used = self._iterate(settings.max_iterations, self.dt_s / settings.max_iterations, settings.velocity_limits)
+        return self._qpos(), used

@@ -1,0 +1,161 @@
+"""Retarget one human clip onto one robot: targets, frame-by-frame IK, ground, metrics."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from crossbfm.datasets.human import HumanMotion
+from crossbfm.datasets.robot_motion import RobotMotion
+from crossbfm.errors import CrossBFMError, InputError
+from crossbfm.retarget.base import IKBackend, IKSettings
+from crossbfm.retarget.ground import GroundSettings, analyse_human_ground, ground_heights_m
+from crossbfm.retarget.metrics import quality_metrics
+from crossbfm.retarget.targets import KEY_BODY_HUMAN, build_ik_targets, scaled_joint_positions_w
+from crossbfm.robots.model import RobotModel
+
+BACKENDS = ("mink", "placo")
+
+
+@dataclass(frozen=True)
+class RetargetResult:
+    """A retargeted clip, its quality metrics (deterministic) and its timings (not): ``ik_s``
+    wall and ``ik_cpu_s`` process CPU time of the IK loop, ``total_s`` wall time of the call."""
+
+    motion: RobotMotion
+    metrics: dict
+    timings_s: dict = field(default_factory=dict)
+    lowest_before_ground_m: np.ndarray | None = None
+    """``(T,)`` lowest collision point [m] of the IK solution before the ground shift."""
+    human_foot_contact: np.ndarray | None = None
+    """``(T, 2)`` the human's foot contacts."""
+
+
+def make_backend(name: str, robot: RobotModel, settings: IKSettings, dt_s: float) -> IKBackend:
+    if name == "mink":
+        from crossbfm.retarget.mink_backend import MinkBackend
+
+        return MinkBackend(robot, settings, dt_s)
+    if name == "placo":
+        from crossbfm.retarget.placo_backend import PlacoBackend
+
+        return PlacoBackend(robot, settings, dt_s)
+    raise CrossBFMError(f"unknown IK backend {name!r}; backends: {list(BACKENDS)}")
+
+
+def initial_qpos(robot: RobotModel, root_pos_w: np.ndarray, root_rot_w: np.ndarray) -> np.ndarray:
+    """The standing pose moved to the root target's position and heading ``(nq,)``."""
+    qpos = robot.standing_qpos.copy()
+    yaw = np.arctan2(root_rot_w[1, 0], root_rot_w[0, 0])
+    qpos[:3] = root_pos_w
+    qpos[3:7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+    return qpos
+
+
+def retarget_clip(
+    human: HumanMotion,
+    robot: RobotModel,
+    *,
+    backend: str | IKBackend = "mink",
+    settings: IKSettings | None = None,
+    ground: GroundSettings | None = None,
+) -> RetargetResult:
+    """Retarget ``human`` onto ``robot`` with a backend name (:data:`BACKENDS`) or an
+    :class:`IKBackend` instance; an IK failure raises :class:`InputError` with clip and frame."""
+    import mujoco
+
+    settings = settings or IKSettings()
+    ground = ground or GroundSettings()
+    where = f"clip {human.clip!r} robot {robot.name!r}"
+    started = time.perf_counter()
+    bad = ~np.all(np.isfinite(human.joint_pos_w), axis=(1, 2))
+    if bad.any():
+        t = int(np.argmax(bad))
+        joint = human.skeleton.joint_names[int(np.argmax(~np.all(np.isfinite(human.joint_pos_w[t]), axis=1)))]
+        raise InputError(f"{where}: non-finite human joint position at frame {human.start_frame + t} (joint {joint!r})")
+    human_ground = analyse_human_ground(human, ground)
+    targets = build_ik_targets(human, robot, human_ground.foot_flat)
+    solver = make_backend(backend, robot, settings, human.dt_s) if isinstance(backend, str) else backend
+    root_pair = [p.point.body for p in robot.config.ik_pairs].index(robot.config.root_body)
+    solver.reset(initial_qpos(robot, targets.pos_w[0, root_pair], targets.rot_w[0, root_pair]))
+
+    model = robot.model
+    num_frames = human.num_frames
+    qpos = np.empty((num_frames, model.nq))
+    iterations = np.empty(num_frames, dtype=np.int64)
+    ik_started, ik_cpu_started = time.perf_counter(), time.process_time()
+    for t in range(num_frames):
+        try:
+            qpos[t], iterations[t] = solver.solve(targets.pos_w[t], targets.rot_w[t])
+        except CrossBFMError as exc:
+            raise InputError(f"{where}: IK failed at frame {human.start_frame + t}: {exc}") from exc
+        if not np.all(np.isfinite(qpos[t])):
+            raise InputError(f"{where}: IK diverged (non-finite qpos) at frame {human.start_frame + t}")
+    ik_seconds, ik_cpu_seconds = time.perf_counter() - ik_started, time.process_time() - ik_cpu_started
+
+    data = mujoco.MjData(model)
+    geom_xpos = np.empty((num_frames, model.ngeom, 3))
+    geom_xmat = np.empty((num_frames, model.ngeom, 9))
+    key_pos = np.full((num_frames, 8, 3), np.nan)
+    self_contacts = np.empty(num_frames, dtype=np.int64)
+    present = robot.key_present
+    for t in range(num_frames):
+        data.qpos[:] = qpos[t]
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_collision(model, data)
+        self_contacts[t] = data.ncon
+        geom_xpos[t], geom_xmat[t] = data.geom_xpos, data.geom_xmat
+        key_pos[t, present] = robot.point_positions_w(data, robot.key_body_ids[present], robot.key_offsets_m[present])
+    lowest_before = robot.collision.lowest_point_z(geom_xpos, geom_xmat)
+    shift = ground_heights_m(human_ground, targets.scales.leg, ground) - lowest_before
+    key_target = scaled_joint_positions_w(human, targets.scales)[:, [human.skeleton.index(n) for n in KEY_BODY_HUMAN]]
+    metrics = quality_metrics(
+        key_pos_w=key_pos,
+        key_target_w=key_target,
+        key_present=present,
+        joint_pos_rad=qpos[:, robot.joint_qpos_adr],
+        joint_range_rad=robot.joint_range_rad,
+        joint_limited=robot.joint_limited,
+        lowest_z_m=lowest_before + shift,
+        human_foot_contact=human_ground.foot_contact,
+        self_contacts=self_contacts,
+        iterations=iterations,
+        ground_shift_m=shift,
+        dt_s=human.dt_s,
+    )
+    metrics.update({f"scale_{k}": v for k, v in targets.scales.to_json().items()})
+    qpos[:, 2] += shift
+    key_pos[:, :, 2] += shift[:, None]
+    qpos[:, 3:7] /= np.linalg.norm(qpos[:, 3:7], axis=1, keepdims=True)
+    motion = RobotMotion(
+        clip=human.clip,
+        robot=robot.name,
+        fps=human.fps,
+        joint_names=robot.joint_names,
+        key_present=present,
+        qpos=qpos,
+        qvel=finite_difference_qvel(model, qpos, human.dt_s),
+        key_body_pos_w=key_pos,
+        start_frame=human.start_frame,
+    )
+    total = time.perf_counter() - started
+    timings = {"ik_s": ik_seconds, "ik_cpu_s": ik_cpu_seconds, "total_s": total}
+    return RetargetResult(motion, metrics, timings, lowest_before, human_ground.foot_contact)
+
+
+def finite_difference_qvel(model, qpos: np.ndarray, dt_s: float) -> np.ndarray:
+    """``(T, nv)`` central differences on the configuration manifold (one-sided at the ends)."""
+    import mujoco
+
+    num_frames = len(qpos)
+    qvel = np.zeros((num_frames, model.nv))
+    if num_frames < 2:
+        return qvel
+    for t in range(num_frames):
+        lo, hi = max(t - 1, 0), min(t + 1, num_frames - 1)
+        mujoco.mj_differentiatePos(model, qvel[t], (hi - lo) * dt_s, qpos[lo], qpos[hi])
+    return qvel
+
+

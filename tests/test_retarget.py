@@ -1,0 +1,214 @@
+"""Retargeting on real LAFAN1 clips: quality, backends, ground, failures, the MCAP output, the stage."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from crossbfm.datasets.bvh import load_bvh
+from crossbfm.datasets.robot_motion import read_robot_motion, write_robot_motion
+from crossbfm.errors import InputError
+from crossbfm.retarget.compare import joint_mae_rad, read_reference_csv
+from crossbfm.retarget.retargeter import retarget_clip
+from crossbfm.retarget.targets import compute_scales, robot_ik_points_w, scaled_joint_positions_w
+from crossbfm.robots import compile_robot
+from crossbfm.robots.resolve import ROBOT_PATH_ENV
+
+FRAMES = 300
+
+
+@pytest.fixture
+def robot_path(shared: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """``$CROSSBFM_ROBOT_PATH`` pointing at ../shared/menagerie (holds the Fourier N1)."""
+    monkeypatch.setenv(ROBOT_PATH_ENV, str(shared / "menagerie"))
+    return shared / "menagerie"
+
+
+@pytest.fixture(scope="module")
+def g1():
+    return compile_robot("g1")
+
+
+@pytest.fixture(scope="module")
+def walk(lafan_dir: Path):
+    return load_bvh(lafan_dir / "walk4_subject1.bvh").slice_frames(0, FRAMES)
+
+
+@pytest.fixture(scope="module")
+def walk_g1(walk, g1):
+    return retarget_clip(walk, g1, backend="mink")
+
+
+def test_g1_walk_quality(walk_g1, walk):
+    m = walk_g1.metrics
+    assert m["frames"] == FRAMES
+    assert m["key_body_error_mean_m"] < 0.05 and m["key_body_error_max_m"] < 0.25
+    assert m["key_body_error_foot_mean_m"] < 0.03
+    assert m["joint_limit_violations"] == 0
+    assert m["lowest_point_m"] >= -0.01 and m["penetration_frames_share"] == 0.0
+    assert m["floating_frames_share"] <= 0.01
+    assert m["foot_skating_m_s"] < 0.1
+    assert 1.0 <= m["ik_iterations_mean"] <= 4.0
+    assert 0.6 < m["scale_leg"] < 0.85  # G1 legs are ~0.62 m, the subject's ~0.86 m
+    motion = walk_g1.motion
+    np.testing.assert_array_equal(motion.timestamps_s, walk.timestamps_s)
+    # the motion moves with the human: the root travels as far as the scaled human root
+    human_travel = np.linalg.norm(walk.root_pos_w[-1, :2] - walk.root_pos_w[0, :2]) * m["scale_leg"]
+    robot_travel = np.linalg.norm(motion.root_pos_w[-1, :2] - motion.root_pos_w[0, :2])
+    assert abs(robot_travel - human_travel) < 0.1
+    # qvel is the finite difference of qpos
+    dt = 1.0 / walk.fps
+    np.testing.assert_allclose(motion.qvel[1:-1, 6:], (motion.qpos[2:, 7:] - motion.qpos[:-2, 7:]) / (2 * dt), atol=1e-9)
+
+
+def test_placo_solves_the_same_task(walk, g1, walk_g1):
+    placo_result = retarget_clip(walk, g1, backend="placo")
+    assert placo_result.metrics["joint_limit_violations"] == 0
+    assert np.mean(np.abs(placo_result.motion.joint_pos_rad - walk_g1.motion.joint_pos_rad)) < 0.01
+    assert abs(placo_result.metrics["key_body_error_mean_m"] - walk_g1.metrics["key_body_error_mean_m"]) < 0.01
+
+
+def test_joint_mae_against_the_reference_retargeter(lafan_dir, shared, g1):
+    human = load_bvh(lafan_dir / "dance1_subject1.bvh").slice_frames(0, FRAMES)
+    result = retarget_clip(human, g1)
+    reference = read_reference_csv(shared / "data" / "g1_reference" / "dance1_subject1.csv", g1.model.nq)
+    mae = joint_mae_rad(result.motion.joint_pos_rad, reference[:, 7:])
+    assert mae < 0.3  # different retargeters differ (~0.2 rad); an unrelated motion gives > 0.4
+    shuffled = joint_mae_rad(result.motion.joint_pos_rad, reference[::-1, 7:][:FRAMES])
+    assert shuffled > mae + 0.05
+
+
+def test_scale_comes_from_limb_lengths(walk, g1):
+    scales = compute_scales(walk, g1)
+    bigger = dataclasses.replace(walk, joint_pos_w=2.0 * walk.joint_pos_w)
+    doubled = compute_scales(bigger, g1)
+    assert doubled.leg == pytest.approx(scales.leg / 2) and doubled.arm == pytest.approx(scales.arm / 2)
+    t1 = compute_scales(walk, compile_robot("t1"))
+    assert t1.leg < scales.leg  # T1's legs are shorter than G1's
+    # the scaled skeleton has the robot's hip width, and shoulders at least as wide as the robot's
+    robot_points = robot_ik_points_w(g1, g1.standing_qpos)
+    scaled = scaled_joint_positions_w(walk, scales)
+    names = walk.skeleton.joint_names
+
+    def width(points, left, right):
+        return np.median(np.linalg.norm(points[..., names.index(left), :] - points[..., names.index(right), :], axis=-1))
+
+    robot_width = {k: np.linalg.norm(robot_points[k[0]] - robot_points[k[1]]) for k in (("LeftUpLeg", "RightUpLeg"), ("LeftArm", "RightArm"))}
+    assert scales.hip_width > scales.torso  # G1's hips are wide for its torso
+    assert width(scaled, "LeftUpLeg", "RightUpLeg") == pytest.approx(robot_width["LeftUpLeg", "RightUpLeg"], abs=0.01)
+    assert width(scaled, "LeftArm", "RightArm") >= robot_width["LeftArm", "RightArm"] - 0.01
+
+
+def test_ground_on_a_floor_phase(lafan_dir, g1):
+    human = load_bvh(lafan_dir / "fallAndGetUp1_subject1.bvh")
+    low = np.min(human.joint_pos_w[:, 0, 2])
+    lowest_frame = int(np.argmin(human.joint_pos_w[:, 0, 2]))
+    window = human.slice_frames(max(0, lowest_frame - 150), lowest_frame + 150)
+    assert low < 0.4  # the window really has the body near the floor
+    m = retarget_clip(window, g1).metrics
+    assert m["lowest_point_m"] >= -0.01
+    assert m["floating_frames_share"] <= 0.01
+    assert m["joint_limit_violations"] == 0
+
+
+def test_bad_human_frame_names_clip_frame_and_joint(walk, g1):
+    pos = walk.joint_pos_w.copy()
+    pos[40:, 3] = np.nan  # left ankle lost from frame 40 on
+    broken = dataclasses.replace(walk.slice_frames(0, 60), joint_pos_w=pos[:60])
+    with pytest.raises(InputError, match=r"clip 'walk4_subject1' robot 'g1'.*frame 40 \(joint 'LeftFoot'\)"):
+        retarget_clip(broken, g1)
+
+
+def test_ik_failure_names_clip_and_frame(walk, g1, monkeypatch):
+    from crossbfm.errors import CrossBFMError
+    from crossbfm.retarget.mink_backend import MinkBackend
+
+    solve = MinkBackend.solve
+    calls = []
+
+    def failing_solve(self, pos_w, rot_w):
+        calls.append(1)
+        if len(calls) == 26:
+            raise CrossBFMError("IK QP has no solution")
+        return solve(self, pos_w, rot_w)
+
+    monkeypatch.setattr(MinkBackend, "solve", failing_solve)
+    with pytest.raises(InputError, match=r"clip 'walk4_subject1' robot 'g1': IK failed at frame 25: IK QP has no solution"):
+        retarget_clip(walk.slice_frames(0, 40), g1)
+
+
+def test_motion_mcap_round_trip_is_deterministic(walk, g1, walk_g1, tmp_path):
+    first, second = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    write_robot_motion(first, walk_g1.motion)
+    write_robot_motion(second, retarget_clip(walk, g1).motion)  # a second, independent solve
+    assert first.read_bytes() == second.read_bytes()
+    back = read_robot_motion(first)
+    np.testing.assert_array_equal(back.qpos, walk_g1.motion.qpos)
+    np.testing.assert_array_equal(back.qvel, walk_g1.motion.qvel)
+    np.testing.assert_array_equal(back.key_body_pos_w, walk_g1.motion.key_body_pos_w)
+    assert back.joint_names == walk_g1.motion.joint_names and back.robot == "g1"
+    part = read_robot_motion(first, start_s=2.0, end_s=3.0)
+    assert part.start_frame == 60 and part.num_frames == 30
+
+
+def test_stage_runs_every_clip_on_every_robot(tmp_path, shared, monkeypatch):
+    import crossbfm.pipeline as pipeline
+    monkeypatch.setenv(ROBOT_PATH_ENV, str(shared / "menagerie"))
+    overrides = {"ingest.duration_s": 6.0, "ingest.clips_per_behaviour": 1, "retarget.robots": ["g1", "n1"]}
+    report = pipeline.run(until="retarget", workspace=tmp_path, overrides=overrides, jobs=1)
+    stage = report.stages["retarget"]
+    clips = report.stages["ingest"]["metrics"]["clips"]
+    assert stage["units_built"] == 2 * clips
+    summary = stage["metrics"]["robots"]
+    assert set(summary) == {"g1", "n1"} and stage["metrics"]["robots_left_out"] == {}
+    for robot in ("g1", "n1"):
+        assert summary[robot]["joint_limit_violations"] == 0
+        assert summary[robot]["lowest_point_m"] >= -0.01
+    again = pipeline.run(until="retarget", workspace=tmp_path, overrides=overrides, jobs=1)
+    assert again.stages["retarget"]["status"] == "cached"
+    entry = pipeline.open_pipeline(tmp_path, overrides=overrides).entry("retarget")
+    ingest = pipeline.open_pipeline(tmp_path, overrides=overrides).entry("ingest")
+    clip = ingest.unit_names[-1]
+    motion = read_robot_motion(entry.unit_dir(f"{clip}__n1") / "motion.mcap")
+    human_frames = entry.unit(f"{clip}__n1")["metrics"]["frames"]
+    assert motion.robot == "n1" and motion.num_frames == human_frames
+    # without the N1 folder the default robot set still runs, and says why N1 is left out
+    # (a fresh workspace: the engine's stage key does not see robot resolution, see the report)
+    monkeypatch.delenv(ROBOT_PATH_ENV)
+    report = pipeline.run(until="retarget", workspace=tmp_path / "without_n1", overrides=overrides, jobs=1)
+    assert "fourier_n1/n1.xml not found" in report.stages["retarget"]["metrics"]["robots_left_out"]["n1"]
+
+
+NOT_COMPARABLE = {("berkeley_humanoid", s) for s in ("left_hip_roll", "right_hip_roll", "left_hip_yaw", "right_hip_yaw")} | {
+    ("op3", "left_elbow"), ("op3", "right_elbow")
+}
+"""Berkeley's hip axes are canted 45 degrees between roll and yaw, and OP3's elbow turns about
+the forward axis (a T-pose design): these joints have no single-slot G1 counterpart."""
+
+
+def test_slot_signs_agree_with_g1_on_the_same_clip(lafan_dir, g1, robot_path):
+    """Every robot's slot trajectories move with G1's (a wrong sign or offset correlates negatively)."""
+    from crossbfm.align.features import slot_angles
+    from crossbfm.robots import JOINT_SLOTS
+
+    def slots_of(robot, human):
+        motion = retarget_clip(human, robot).motion
+        angles, present = slot_angles(motion.joint_pos_rad, motion.joint_names, robot.config.joint_slots)
+        return angles, present.astype(bool)
+
+    human = load_bvh(lafan_dir / "dance1_subject1.bvh").slice_frames(0, FRAMES)
+    reference, _ = slots_of(g1, human)
+    for name in ("t1", "h1", "n1", "op3", "berkeley_humanoid", "apollo"):
+        slots, present = slots_of(compile_robot(name), human)
+        correlations = []
+        for i, slot in enumerate(JOINT_SLOTS):
+            a, b = reference[:, i], slots[:, i]
+            if not present[i] or (name, slot) in NOT_COMPARABLE or a.std() < 0.1 or b.std() < 0.05:
+                continue
+            correlation = np.corrcoef(a, b)[0, 1]
+            assert correlation > 0.0, (name, slot, correlation)
+            correlations.append(correlation)
+        assert len(correlations) >= 5 and np.median(correlations) > 0.8, (name, correlations)
