@@ -1,0 +1,159 @@
+"""Encoder benchmark: training throughput, model FLOPs utilisation, streaming latency, paper budget.
+
+    python benchmarks/encoder.py [--robots 3] [--steps 6] [--json FILE]
+
+* training throughput: optimisation steps of the paper's batch (22 windows x R robots x 64 frames,
+  H = 256) on the synthetic corpus, reported as windows/s (window indices) and robot-windows/s;
+* MFU: the model FLOPs of those steps per second (analytic count: 2 FLOPs per multiply-add of every
+  matmul, attention scores and mixing over the full window, backward = 2 x forward) against the
+  machine's own measured fp32 matmul FLOP/s on the same device and threads;
+* streaming latency per frame on one CPU core (target < 1 ms), one stream and R streams at once;
+* the paper's 400-epoch budget on LAFAN1 (496,672 frames, one epoch = 7,760 windows x R robots)
+  at the measured step time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from rich.console import Console
+from rich.table import Table
+
+from crossbfm.encoder import CrossEmbodimentEncoder, EncoderConfig, MultiRobotWindowDataset, StreamingEncoder
+from crossbfm.encoder.synthetic import synthetic_corpus
+from crossbfm.encoder.train import TrainConfig, resolve_device, train_epoch
+
+LAFAN_FRAMES = 496_672
+PAPER_EPOCHS = 400
+STREAM_TARGET_MS = 1.0
+
+
+def forward_flops_per_window(config: EncoderConfig, frames: int) -> float:
+    """Forward FLOPs of one window of ``frames`` frames."""
+    h = config.hidden
+    matmul = config.input_dim * h + config.layers * (4 * h * h + 2 * config.ff_multiplier * h * h)
+    matmul += h * config.latent_dim
+    attention = config.layers * 2 * frames * h  # q.k scores and weighted values, per frame
+    return 2.0 * frames * (matmul + attention)
+
+
+def matmul_flops_per_s(device: torch.device, size: int = 2048, repeats: int = 8) -> float:
+    a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
+    for _ in range(2):
+        a @ b
+    _sync(device)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    _sync(device)
+    return repeats * 2.0 * size**3 / (time.perf_counter() - start)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def training_step_s(robots: int, steps: int, device: torch.device) -> float:
+    config = TrainConfig(device=device.type)
+    corpus = synthetic_corpus(
+        [f"robot{i}" for i in range(robots)], train_clips=4, validation_clips=0, frames=64 * 22 * (steps + 2) // 2
+    )
+    torch.manual_seed(0)
+    model = CrossEmbodimentEncoder(EncoderConfig()).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    data = MultiRobotWindowDataset(corpus, corpus.robots, corpus.full_spans(), window_frames=64, seed=0)
+    batches = [b for b in data.batches(0, config.batch_windows) if len(b.features) == 22 * robots][: steps + 1]
+    train_epoch(model, optimizer, batches[:1], config, device)  # warm-up
+    _sync(device)
+    start = time.perf_counter()
+    train_epoch(model, optimizer, batches[1:], config, device)
+    _sync(device)
+    return (time.perf_counter() - start) / len(batches[1:])
+
+
+def streaming_ms(streams: int, frames: int = 512) -> tuple[float, float]:
+    """Median and 90th-percentile milliseconds per step on one CPU thread."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    encoder = StreamingEncoder(CrossEmbodimentEncoder(EncoderConfig()), context_frames=64, streams=streams)
+    x = np.random.default_rng(0).normal(size=(frames + 64, streams, 163)).astype(np.float32)
+    for frame in x[:64]:
+        encoder.step(frame)
+    times = []
+    for frame in x[64:]:
+        start = time.perf_counter()
+        encoder.step(frame)
+        times.append(time.perf_counter() - start)
+    torch.set_num_threads(threads)
+    return 1e3 * float(np.median(times)), 1e3 * float(np.percentile(times, 90))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--robots", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=6)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+
+    device = resolve_device("auto")
+    peak = matmul_flops_per_s(device)
+    step_s = training_step_s(args.robots, args.steps, device)
+    flops_step = 3.0 * forward_flops_per_window(EncoderConfig(), 64) * 22 * args.robots
+    achieved = flops_step / step_s
+    stream_one, stream_one_p90 = streaming_ms(1)
+    stream_many, _ = streaming_ms(args.robots)
+    steps_per_epoch = math.ceil(LAFAN_FRAMES // 64 / 22)
+    paper_h = PAPER_EPOCHS * steps_per_epoch * step_s / 3600
+
+    figures = {
+        "device": str(device),
+        "torch_threads": torch.get_num_threads(),
+        "robots": args.robots,
+        "train_step_s": step_s,
+        "train_windows_per_s": 22 / step_s,
+        "train_robot_windows_per_s": 22 * args.robots / step_s,
+        "model_flops_per_s": achieved,
+        "matmul_flops_per_s": peak,
+        "mfu": achieved / peak,
+        "stream_ms_per_frame_1_stream": stream_one,
+        "stream_ms_p90_1_stream": stream_one_p90,
+        f"stream_ms_per_step_{args.robots}_streams": stream_many,
+        "stream_ms_per_robot_frame": stream_many / args.robots,
+        "paper_budget_steps": PAPER_EPOCHS * steps_per_epoch,
+        "paper_budget_hours": paper_h,
+    }
+    table = Table(title=f"encoder (H=256, batch 22 windows x {args.robots} robots x 64 frames) on {device}")
+    for column in ("measure", "value", "peer / target", "ratio"):
+        table.add_column(column)
+    table.add_row("train windows/s", f"{22 / step_s:.1f}", f"robot-windows/s {22 * args.robots / step_s:.1f}", "")
+    table.add_row(
+        "model FLOP/s (train)", f"{achieved / 1e9:.1f} G", f"matmul {peak / 1e9:.1f} G", f"MFU {achieved / peak:.2f}"
+    )
+    table.add_row(
+        "stream ms/frame, 1 core",
+        f"{stream_one:.3f} (p90 {stream_one_p90:.3f})",
+        f"{STREAM_TARGET_MS} ms",
+        f"{stream_one / STREAM_TARGET_MS:.2f}",
+    )
+    table.add_row(
+        f"stream ms/robot-frame, {args.robots} streams",
+        f"{stream_many / args.robots:.3f}",
+        f"{STREAM_TARGET_MS} ms",
+        f"{stream_many / args.robots / STREAM_TARGET_MS:.2f}",
+    )
+    table.add_row("paper 400 epochs LAFAN1", f"{paper_h:.1f} h", f"{PAPER_EPOCHS * steps_per_epoch} steps", "")
+    Console().print(table)
+    if args.json is not None:
+        args.json.write_text(json.dumps(figures, indent=1, sort_keys=True) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,262 @@
+"""Encoder stage: distil the G1 latent labels into one cross-embodiment encoder (and its variants).
+
+Inputs: the ingest split (``catalog.json``), every robot's canonical 163-d frames (align units
+``clip__robot``) and the per-clip G1 latents (label units ``clip``). One unit per variant
+(``unified``, ``per_robot__<robot>``, ``loro__<robot>``, ``fraction__<f>``, ``width__<H>``,
+``bidirectional``; see :mod:`crossbfm.encoder.variants`), so the engine caches each one and adding a
+variant trains only that one. Each unit writes ``encoder.safetensors``, ``curves.mcap`` and
+``metrics.json``; ``finalize`` writes ``variants.json`` and ``variants.md`` (one row per variant).
+
+Budget: the embedded default trains ``epochs=20`` (a few CPU minutes on the default corpus);
+the paper's budget is ``epochs=400`` (``--set encoder.epochs=400``, best on a GPU).
+An interrupted unit resumes from its per-epoch checkpoint in the engine's per-unit scratch folder.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Literal
+
+from crossbfm.errors import ConfigError, InputError
+from crossbfm.pipeline.stage import (
+    Params,
+    Stage,
+    StageContext,
+    UnitRecord,
+    UnitSpec,
+    unit_name,
+)
+
+if TYPE_CHECKING:
+    from crossbfm.encoder.dataset import EncoderCorpus
+    from crossbfm.encoder.model import EncoderConfig
+    from crossbfm.encoder.train import TrainConfig
+    from crossbfm.encoder.variants import VariantSpec
+    from crossbfm.pipeline.stage import StageEntry
+
+VARIANT_PARAMS = (
+    "robots",
+    "unified",
+    "per_robot_hidden",
+    "leave_one_robot_out",
+    "data_fractions",
+    "widths",
+    "bidirectional",
+)
+TABLE_KEYS = ("alignment", "agreement", "alignment_random", "agreement_random")
+SUMMARY_KEYS = tuple(f"{k}_mean" for k in TABLE_KEYS)
+
+
+@dataclass(frozen=True, kw_only=True)
+class EncoderParams(Params):
+    hidden: int = 256
+    layers: int = 4
+    heads: int = 8
+    epochs: int = 20
+    """Small CPU budget; the paper trains 400 epochs."""
+    batch_windows: int = 22
+    window_frames: int = 64
+    context_frames: int = 64
+    """Frames of history at inference (validation, streaming): the training window by default."""
+    learning_rate: float = 2e-4
+    weight_decay: float = 1e-4
+    grad_clip_norm: float = 1.0
+    validate_every_epochs: int = 5
+    seed: int = 0
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    robots: tuple[str, ...] = ()
+    """Robots to use (empty: every robot of the align stage)."""
+    unified: bool = True
+    per_robot_hidden: int | None = None
+    """Width of the per-robot encoders (paper: 512); ``None`` skips them."""
+    leave_one_robot_out: bool = False
+    data_fractions: tuple[float, ...] = ()
+    widths: tuple[int, ...] = ()
+    bidirectional: bool = False
+
+
+class EncoderStage(Stage):
+    name = "encoder"
+    Params = EncoderParams
+    inputs = ("ingest", "align", "label")
+    libraries = ("numpy", "torch", "safetensors", "mcap", "protobuf")
+    description = "cross-embodiment encoder distillation (unified encoder + variants)"
+    # These only choose which variants (units) exist; what a variant trains enters its unit key
+    # through the fingerprint (robots, model shape, data fraction), so adding a variant trains it alone.
+    unit_scoped_params = VARIANT_PARAMS
+
+    def validate(self, ctx: StageContext) -> None:
+        self._variants(ctx)
+        self._configs(ctx.params)
+
+    def units(self, ctx: StageContext) -> Sequence[UnitSpec]:
+        align_units = ctx.input("align").unit_names
+        specs = []
+        for variant in self._variants(ctx):
+            robots = set(variant.train_robots) | set(variant.eval_robots)
+            reads = tuple(n for n in align_units if _split_align_unit(n)[1] in robots)
+            specs.append(
+                UnitSpec(
+                    variant.name,
+                    reads={"ingest": None, "align": reads, "label": None},
+                    fingerprint=variant_fingerprint(variant),
+                    labels={"variant": variant.name},
+                )
+            )
+        return specs
+
+    def run_unit(self, ctx: StageContext, unit: UnitSpec, out_dir: Path) -> Mapping[str, object]:
+        from crossbfm.encoder.run import run_variant
+
+        variant = next(v for v in self._variants(ctx) if v.name == unit.name)
+        robots = sorted(set(variant.train_robots) | set(variant.eval_robots))
+        corpus, fps_hz = load_corpus(ctx, robots)
+        _, train_config = self._configs(ctx.params)
+        # ctx.scratch_dir is keyed by the unit key: an interrupted unit resumes from its last epoch
+        return run_variant(
+            corpus, variant, train_config, scratch_dir=ctx.scratch_dir, out_dir=out_dir, fps_hz=fps_hz, progress=True
+        )
+
+    def finalize(self, ctx: StageContext, units: Mapping[str, UnitRecord], out_dir: Path) -> Mapping[str, object]:
+        from crossbfm.encoder.run import write_json
+
+        rows = {name: dict(record.metrics) for name, record in units.items()}
+        write_json(rows, out_dir / "variants.json")
+        header = "| variant | robots | H | causal | " + " | ".join(SUMMARY_KEYS) + " |"
+        lines = [header, "|" + "---|" * (4 + len(SUMMARY_KEYS))]
+        for name, m in rows.items():
+            cells = [f"{m[k]:.4f}" if k in m else "" for k in SUMMARY_KEYS]
+            lines.append(
+                f"| {name} | {','.join(m['train_robots'])} | {m['hidden']} | {m['causal']} | "
+                + " | ".join(cells)
+                + " |"
+            )
+        (out_dir / "variants.md").write_text("\n".join(lines) + "\n")
+        summary = {name: {k: m[k] for k in SUMMARY_KEYS if k in m} for name, m in rows.items()}
+        main = rows.get("unified", {})
+        return {
+            "variants": summary,
+            **{k: main[k] for k in TABLE_KEYS if k in main},
+        }
+
+    def _variants(self, ctx: StageContext) -> list[VariantSpec]:
+        from crossbfm.encoder.variants import plan_variants
+
+        p = ctx.params
+        available = sorted({_split_align_unit(n)[1] for n in ctx.input("align").unit_names})
+        if not available:
+            raise InputError("the align stage has no clip x robot units to train the encoder on")
+        unknown = sorted(set(p.robots) - set(available))
+        if unknown:
+            raise ConfigError(f"encoder.robots {unknown} are not in the align stage; robots there: {available}")
+        model, _ = self._configs(p)
+        return plan_variants(
+            p.robots or available,
+            model,
+            unified=p.unified,
+            per_robot_hidden=p.per_robot_hidden,
+            leave_one_robot_out=p.leave_one_robot_out,
+            data_fractions=p.data_fractions,
+            widths=p.widths,
+            bidirectional=p.bidirectional,
+        )
+
+    @staticmethod
+    def _configs(p: EncoderParams) -> tuple[EncoderConfig, TrainConfig]:
+        from crossbfm.encoder.model import EncoderConfig
+        from crossbfm.encoder.train import TrainConfig
+
+        model = EncoderConfig(hidden=p.hidden, layers=p.layers, heads=p.heads)
+        if p.context_frames > model.max_len or p.window_frames > model.max_len:
+            raise ConfigError(f"encoder window/context frames must be <= max_len={model.max_len}")
+        train = TrainConfig(
+            epochs=p.epochs,
+            batch_windows=p.batch_windows,
+            window_frames=p.window_frames,
+            learning_rate=p.learning_rate,
+            weight_decay=p.weight_decay,
+            grad_clip_norm=p.grad_clip_norm,
+            validate_every_epochs=p.validate_every_epochs,
+            context_frames=p.context_frames,
+            seed=p.seed,
+            device=p.device,
+        )
+        return model, train
+
+
+def _split_align_unit(name: str) -> tuple[str, str]:
+    clip, sep, robot = name.partition("__")
+    if not sep:
+        raise InputError(f"align unit {name!r} is not named '<clip>__<robot>'")
+    return clip, robot
+
+
+def variant_fingerprint(variant: VariantSpec) -> dict[str, object]:
+    """What a variant trains, beyond the stage's shared parameters."""
+    return {
+        "train_robots": list(variant.train_robots),
+        "eval_robots": list(variant.eval_robots),
+        "model": json.loads(variant.model.to_json()),
+        "data_fraction": variant.data_fraction,
+    }
+
+
+def read_split(catalog_path: Path) -> tuple[tuple[str, ...], tuple[str, ...], float]:
+    """(train clips, validation clips, fps) from the ingest ``catalog.json``.
+
+    Accepts a list of :class:`crossbfm.datasets.catalog.ClipInfo` rows, ``{"clips": [rows]}`` or
+    ``{clip: row}``; each row needs ``clip`` and ``split`` (and ``fps``, default 30).
+    """
+    try:
+        data = json.loads(catalog_path.read_text())
+    except (OSError, ValueError) as error:
+        raise InputError(f"{catalog_path}: cannot read the ingest catalog ({error})") from error
+    rows = data.get("clips", list(data.values())) if isinstance(data, dict) else data
+    if not isinstance(rows, list) or not all(isinstance(r, dict) and "clip" in r and "split" in r for r in rows):
+        raise InputError(f"{catalog_path}: expected a list of clip rows with 'clip' and 'split'")
+    bad = [r["clip"] for r in rows if r["split"] not in ("train", "validation")]
+    if bad:
+        raise InputError(f"{catalog_path}: clips {bad} have a split other than 'train'/'validation'")
+    fps = {float(r.get("fps", 30.0)) for r in rows}
+    if len(fps) != 1:
+        raise InputError(f"{catalog_path}: clips at several frame rates {sorted(fps)}; the encoder needs one")
+    train = tuple(sorted(r["clip"] for r in rows if r["split"] == "train"))
+    validation = tuple(sorted(r["clip"] for r in rows if r["split"] == "validation"))
+    return train, validation, fps.pop()
+
+
+def _unit_file(entry: StageEntry, unit: str, filename: str, what: str) -> Path:
+    """``filename`` in the folder of an upstream unit."""
+    try:
+        path = entry.unit_dir(unit) / filename
+    except KeyError:
+        raise InputError(f"{what}: stage {entry.stage!r} has no unit {unit!r}") from None
+    if not path.is_file():
+        raise InputError(f"{what}: {path} is missing")
+    return path
+
+
+def load_corpus(ctx: StageContext, robots: Sequence[str]) -> tuple[EncoderCorpus, float]:
+    """The encoder corpus of ``robots`` from the upstream entries, and the frame rate (Hz)."""
+    from crossbfm.bfm.labels_io import read_latent_labels
+    from crossbfm.datasets.canonical import read_canonical
+    from crossbfm.encoder.dataset import EncoderCorpus
+    from crossbfm.stages.align import CANONICAL_FILE
+    from crossbfm.stages.label import LABELS_FILE
+
+    train, validation, fps_hz = read_split(ctx.input("ingest").file("catalog.json"))
+    align, label = ctx.input("align"), ctx.input("label")
+    clips = train + validation
+    labels = {c: read_latent_labels(_unit_file(label, c, LABELS_FILE, f"clip {c!r} labels")) for c in clips}
+    features = {
+        robot: {
+            c: read_canonical(_unit_file(align, unit_name(c, robot), CANONICAL_FILE, f"clip {c!r} robot {robot!r}"))
+            for c in clips
+        }
+        for robot in robots
+    }
+    corpus = EncoderCorpus(features=features, labels=labels, train_clips=train, validation_clips=validation)
+    return corpus, fps_hz
