@@ -1,0 +1,55 @@
+"""``pipeline release NAME [--dir OUT]``; ``pipeline verify MANIFEST [--dir RELEASE]`` dispatches to
+:func:`verify_release_command` (the store's ``verify`` command, given a release manifest)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from crossbfm.pipeline.store import DEFAULT_WORKSPACE
+
+DEFAULT_RELEASE_DIR = Path("releases")
+
+
+def release(
+    name: Annotated[str, typer.Argument(help="Release name (crossbfm-v1): the folder and manifests/NAME.json.")],
+    out_dir: Annotated[Path, typer.Option("--dir", help="Where the release folder and manifests/ go.")] = DEFAULT_RELEASE_DIR,
+    workspace: Annotated[Path, typer.Option("--workspace", "-w", help="Workspace folder holding the store.")] = DEFAULT_WORKSPACE,
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="TOML configuration.")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", "-s", help="Override a parameter: stage.param=value.")] = None,
+) -> None:
+    """Build a versioned dataset (MCAP corpus, latents, BeyondMimic NPZ, configs, splits, metrics) from the store."""
+    from crossbfm.pipeline.api import open_pipeline
+    from crossbfm.pipeline.config import parse_override
+    from crossbfm.release.build import build_release
+
+    overrides = {}
+    for text in set_ or []:
+        stage, param, value = parse_override(text)
+        overrides[f"{stage}.{param}"] = value
+    result = build_release(open_pipeline(workspace, config, overrides), name, out_dir)
+    typer.echo(
+        f"release {result.name}: {len(result.clips)} clips x {len(result.robots)} robots ({', '.join(result.robots)}), "
+        f"{result.frames} frames per robot, {result.files} files, {result.bytes:,} bytes\n"
+        f"  folder   {result.release_dir}\n  manifest {result.manifest_path}"
+    )
+
+
+def default_release_dir(manifest: Path) -> Path:
+    """``OUT/manifests/NAME.json`` describes ``OUT/NAME``."""
+    return manifest.parent.parent / manifest.stem
+
+
+def verify_release_command(manifest: Path, release_dir: Path | None = None) -> None:
+    """Re-hash the release against its manifest; raises ``IntegrityError`` (exit 4) naming each bad file."""
+    from crossbfm.release.manifest import verify_release
+
+    folder = release_dir if release_dir is not None else default_release_dir(manifest)
+    count = verify_release(manifest, folder)
+    typer.echo(f"release {folder}: all {count} files match {manifest}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("release")(release)

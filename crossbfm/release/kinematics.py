@@ -1,0 +1,99 @@
+"""Body trajectories of a robot motion from its ``qpos`` / ``qvel``, computed by MuJoCo.
+
+One place turns joint-space motion into per-body world poses and velocities: the viewer poses
+its meshes with :func:`body_poses_w`, the release's BeyondMimic export adds the velocities
+(:func:`body_trajectories_w`). Bodies are the model's bodies in MuJoCo order without the world
+body (index ``b`` here is MuJoCo body ``b + 1``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from crossbfm.errors import InputError
+
+
+@dataclass(frozen=True)
+class BodyTrajectories:
+    """World-frame trajectories of every body (``B = nbody - 1``), ``T`` frames.
+
+    Attributes:
+        body_names: ``(B,)`` in MuJoCo order.
+        body_pos_w: ``(T, B, 3)`` body frame origins [m].
+        body_quat_w: ``(T, B, 4)`` body orientations, ``wxyz``.
+        body_lin_vel_w: ``(T, B, 3)`` linear velocity of the body origin [m/s] (``None`` without qvel).
+        body_ang_vel_w: ``(T, B, 3)`` angular velocity in the world frame [rad/s] (``None`` without qvel).
+    """
+
+    body_names: tuple[str, ...]
+    body_pos_w: np.ndarray
+    body_quat_w: np.ndarray
+    body_lin_vel_w: np.ndarray | None = None
+    body_ang_vel_w: np.ndarray | None = None
+
+
+def _check_qpos(model, qpos: np.ndarray, where: str) -> np.ndarray:
+    qpos = np.asarray(qpos, dtype=np.float64)
+    if qpos.ndim != 2 or qpos.shape[1] != model.nq:
+        raise InputError(f"{where}: qpos must be (T, {model.nq}), got {qpos.shape}")
+    if not np.isfinite(qpos).all():
+        frame = int(np.argwhere(~np.isfinite(qpos))[0, 0])
+        raise InputError(f"{where}: non-finite qpos at frame {frame}")
+    return qpos
+
+
+def body_names(model) -> tuple[str, ...]:
+    return tuple(model.body(b).name or f"body{b}" for b in range(1, model.nbody))
+
+
+def body_poses_w(model, qpos: np.ndarray, where: str = "motion") -> BodyTrajectories:
+    """Body poses of every frame (``mj_kinematics`` per frame); ``qpos`` is ``(T, nq)``."""
+    import mujoco
+
+    qpos = _check_qpos(model, qpos, where)
+    data = mujoco.MjData(model)
+    pos = np.empty((len(qpos), model.nbody - 1, 3))
+    quat = np.empty((len(qpos), model.nbody - 1, 4))
+    for t, q in enumerate(qpos):
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        pos[t] = data.xpos[1:]
+        quat[t] = data.xquat[1:]
+    return BodyTrajectories(body_names(model), pos, quat)
+
+
+def body_trajectories_w(model, qpos: np.ndarray, qvel: np.ndarray, where: str = "motion") -> BodyTrajectories:
+    """Poses and velocities of every body: ``qpos (T, nq)``, ``qvel (T, nv)``.
+
+    Velocities are MuJoCo's: ``mj_objectVelocity`` of the body frame (``mjOBJ_XBODY``: at the body
+    origin, world orientation) after ``mj_kinematics``, ``mj_comPos`` and ``mj_comVel``, so they
+    follow ``qvel`` exactly (the link velocities mjlab's motion files hold).
+    """
+    import mujoco
+
+    qpos = _check_qpos(model, qpos, where)
+    qvel = np.asarray(qvel, dtype=np.float64)
+    if qvel.shape != (len(qpos), model.nv):
+        raise InputError(f"{where}: qvel must be ({len(qpos)}, {model.nv}), got {qvel.shape}")
+    data = mujoco.MjData(model)
+    num_frames, num_bodies = len(qpos), model.nbody - 1
+    pos = np.empty((num_frames, num_bodies, 3))
+    quat = np.empty((num_frames, num_bodies, 4))
+    lin = np.empty((num_frames, num_bodies, 3))
+    ang = np.empty((num_frames, num_bodies, 3))
+    velocity = np.empty(6)  # [angular, linear]
+    for t in range(num_frames):
+        data.qpos[:] = qpos[t]
+        data.qvel[:] = qvel[t]
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)
+        mujoco.mj_comVel(model, data)
+        pos[t] = data.xpos[1:]
+        quat[t] = data.xquat[1:]
+        for b in range(1, model.nbody):
+            mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_XBODY, b, velocity, 0)
+            ang[t, b - 1] = velocity[:3]
+            lin[t, b - 1] = velocity[3:]
+    return BodyTrajectories(body_names(model), pos, quat, lin, ang)

@@ -1,0 +1,59 @@
+"""Side-by-side rerun viewer of a clip: the human and every robot on one timeline.
+
+Public API::
+
+    from crossbfm.viewer import load_view_clip, show_clip
+    view = load_view_clip(pipeline, clip="walk1_subject1", robots=("g1", "t1"))
+    show_clip(view, save=Path("walk.rrd"))   # or save=None: a viewer where a display exists
+
+``pipeline view [--clip C] [--robots R ...] [--save out.rrd]`` is the CLI (:mod:`crossbfm.viewer.cli`).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+from crossbfm.viewer.data import RobotTrack, ViewClip, load_view_clip
+
+APPLICATION_ID = "crossbfm_view"
+
+
+def display_available() -> bool:
+    """Whether a viewer window can open here (an X11 / Wayland display, or macOS / Windows)."""
+    return sys.platform in ("darwin", "win32") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def default_save_path(view: ViewClip) -> Path:
+    return Path(f"{view.clip}.rrd")
+
+
+def show_clip(view: ViewClip, save: Path | None = None) -> Path | None:
+    """Log ``view``; write it to ``save`` (or, without a display, to ``<clip>.rrd``) or spawn a viewer.
+
+    Returns the ``.rrd`` written, or ``None`` when a viewer was spawned.
+    """
+    import rerun as rr
+
+    from crossbfm.viewer.recording import blueprint, log_view
+
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"{view.clip}")
+    layout = blueprint(view)
+    if save is None and display_available():
+        rec.spawn(default_blueprint=layout)
+        log_view(rec, view)
+        rec.flush()
+        return None
+    path = Path(save) if save is not None else default_save_path(view)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    rec.save(tmp, default_blueprint=layout)
+    log_view(rec, view)
+    rec.flush()
+    rec.disconnect()
+    os.replace(tmp, path)
+    return path
+
+
+__all__ = ["APPLICATION_ID", "RobotTrack", "ViewClip", "display_available", "load_view_clip", "show_clip"]
