@@ -62,22 +62,22 @@ def canonical_frames(
     key_rel_heading = quat_rotate_inverse(heading_per_body, key_body_pos_w - root_pos_w[:, None, :]) / scale_m
     key_rel_heading = key_rel_heading * key_body_present[None, :, None]
     root_tilt = quat_canonical(quat_mul(quat_conj(heading_w), root_quat_w))
-    root_vel_heading = quat_rotate_inverse(heading_w, _derivative(root_pos_w, fps)) / scale_m
+    root_vel_heading = quat_rotate_inverse(heading_w, time_derivative(root_pos_w, fps)) / scale_m
 
     frames = np.zeros((num_frames, layout.CANONICAL_DIM))
     frames[:, layout.KEY_POS] = key_rel_heading.reshape(num_frames, -1)
-    frames[:, layout.KEY_VEL] = _derivative(key_rel_heading.reshape(num_frames, -1), fps)
+    frames[:, layout.KEY_VEL] = time_derivative(key_rel_heading.reshape(num_frames, -1), fps)
     frames[:, layout.KEY_MASK] = key_body_present
     frames[:, layout.ROOT_HEIGHT] = root_pos_w[:, 2:3] / scale_m
     frames[:, layout.ROOT_QUAT] = root_tilt
     frames[:, layout.ROOT_LIN_VEL] = root_vel_heading
     frames[:, layout.JOINT_POS] = slot_pos * slot_present
-    frames[:, layout.JOINT_VEL] = _derivative(slot_pos, fps) * slot_present
+    frames[:, layout.JOINT_VEL] = time_derivative(slot_pos, fps) * slot_present
     frames[:, layout.JOINT_MASK] = slot_present
     return frames.astype(np.float32)
 
 
-def _derivative(values: np.ndarray, fps: float) -> np.ndarray:
+def time_derivative(values: np.ndarray, fps: float) -> np.ndarray:
     """Central finite difference along time (one-sided at the ends) x ``fps``; 0 for one frame."""
     if values.shape[0] < 2:
         return np.zeros_like(values)

@@ -91,14 +91,13 @@ def _robot_stats(ctx: StageContext, out_dir: Path) -> Mapping:
 
     from crossbfm.align.distributions import height_features, quantiles
     from crossbfm.datasets.robot_motion import read_robot_motion
-    from crossbfm.robots import load_robot
 
     retarget = ctx.input("retarget")
     root_heights: dict[str, list[np.ndarray]] = {}
     heights: dict[str, dict[str, list[np.ndarray]]] = {}
     for name, _, robot in retargeted_pairs(retarget, ctx.params.robots):
         motion = read_robot_motion(retarget.unit_dir(name) / "motion.mcap")
-        present = _key_body_present(load_robot(robot))
+        present = motion.key_present
         root_heights.setdefault(robot, []).append(motion.root_pos_w[:, 2])
         for feature, values in height_features(motion.root_pos_w, motion.key_body_pos_w, present).items():
             heights.setdefault(robot, {}).setdefault(feature, []).append(values)
@@ -114,11 +113,12 @@ def _robot_stats(ctx: StageContext, out_dir: Path) -> Mapping:
     return {"scale_m": {robot: s["scale_m"] for robot, s in stats.items()}}
 
 
-def _key_body_present(config):
-    """(8,) 1/0 mask of the key bodies the robot has."""
-    import numpy as np
+def _log_times(path: Path, topic: str):
+    """(T,) int64 log times [ns] of a channel's messages."""
+    from crossbfm.datasets.mcap_io import McapReader
 
-    return np.array([point is not None for point in config.key_bodies], dtype=np.float64)
+    with McapReader(path) as mcap_in:
+        return mcap_in.read_arrays(topic, fields=())["log_time_ns"]
 
 
 def _align_unit(ctx: StageContext, unit: UnitSpec, out_dir: Path) -> Mapping:
@@ -126,22 +126,21 @@ def _align_unit(ctx: StageContext, unit: UnitSpec, out_dir: Path) -> Mapping:
 
     from crossbfm.align.features import canonical_frames, slot_angles
     from crossbfm.datasets.canonical import write_canonical
-    from crossbfm.datasets.human_mcap import MOTION_TOPIC
-    from crossbfm.datasets.mcap_io import McapReader
+    from crossbfm.datasets.human_mcap import MOTION_TOPIC as HUMAN_TOPIC
+    from crossbfm.datasets.robot_motion import MOTION_TOPIC as ROBOT_TOPIC
     from crossbfm.datasets.robot_motion import read_robot_motion
     from crossbfm.robots import load_robot
 
     clip, robot = unit.labels["clip"], unit.labels["robot"]
-    with McapReader(ctx.input("ingest").unit_dir(clip) / "human.mcap") as human:
-        human_times = human.read_arrays(MOTION_TOPIC, fields=())["log_time_ns"]
     motion_path = ctx.input("retarget").unit_dir(unit.name) / "motion.mcap"
+    human_times = _log_times(ctx.input("ingest").unit_dir(clip) / "human.mcap", HUMAN_TOPIC)
+    _check_timeline(human_times, _log_times(motion_path, ROBOT_TOPIC), clip, robot, motion_path)
     motion = read_robot_motion(motion_path)
-    _check_timeline(human_times, motion.log_time_ns, clip, robot, motion_path)
 
     config = load_robot(robot)
     scale_m = json.loads((ctx.shared_dir / ROBOT_STATS_FILE).read_text())[robot]["scale_m"]
-    slots, slot_present = slot_angles(motion.joint_pos, motion.joint_names, config.joint_slots)
-    key_present = _key_body_present(config)
+    slots, slot_present = slot_angles(motion.joint_pos_rad, motion.joint_names, config.joint_slots)
+    key_present = motion.key_present.astype(np.float64)
     frames = canonical_frames(
         root_pos_w=motion.root_pos_w,
         root_quat_w=motion.root_quat_w,

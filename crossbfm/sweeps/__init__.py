@@ -1,0 +1,10 @@
+"""Ablation sweeps over the encoder's input (issue 8: retarget corruptions).
+
+* :mod:`crossbfm.sweeps.corruptions`: the four corruptions as pure functions on ``(T, 163)``
+  canonical frames (numpy only);
+* :mod:`crossbfm.sweeps.evaluate`: one grid point in the deployment or the training regime (torch);
+* :mod:`crossbfm.sweeps.report`: CSV / Markdown table and PNG plot;
+* :mod:`crossbfm.sweeps.graph`: :data:`SWEEP_STAGES`, the default graph up to the encoder plus
+  :class:`crossbfm.stages.sweep.SweepStage`;
+* :mod:`crossbfm.sweeps.cli`: ``pipeline sweep corruption``.
+"""

@@ -1,0 +1,99 @@
+"""``pipeline sweep ...`` commands (added to the ``pipeline`` app by :func:`register`).
+
+``pipeline sweep corruption [--robot R] [--regime deploy|train] [--grid KIND=V1,V2 ...] [-w WS] [--set ...]``
+brings ingest .. encoder up to date (cached stages are skipped) and then the sweep stage, in the
+graph :data:`crossbfm.sweeps.graph.SWEEP_STAGES`. ``--grid`` gives the whole grid: the kinds it
+names get those magnitudes and the kinds it does not name are left out (without ``--grid`` the
+configured or default grid is used). Kinds: ``bias`` (multiples of 0.027 rad rms), ``noise``
+(sigma, rad), ``shift`` (delta, frames), ``clip_offset`` (k, frames).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from crossbfm.errors import ConfigError
+from crossbfm.pipeline.config import parse_override
+from crossbfm.pipeline.store import DEFAULT_WORKSPACE
+
+SWEEP_GRAPH = "crossbfm.sweeps.graph:SWEEP_STAGES"
+GRID_FIELDS = {"bias": "bias", "noise": "noise_rad", "shift": "shift_frames", "clip_offset": "clip_offset_frames"}
+
+
+def grid_overrides(grid: list[str]) -> dict[str, Any]:
+    """``["bias=1,2", "shift=-2,2"]`` -> sweep overrides setting every grid field (unnamed kinds empty)."""
+    values: dict[str, Any] = {f"sweep.{field}": () for field in GRID_FIELDS.values()}
+    for text in grid:
+        kind, sep, magnitudes = text.partition("=")
+        kind = kind.strip()
+        if not sep or kind not in GRID_FIELDS:
+            raise ConfigError(f"--grid expects KIND=V1,V2,... with KIND one of {', '.join(GRID_FIELDS)}; got {text!r}")
+        values[f"sweep.{GRID_FIELDS[kind]}"] = tuple(v.strip() for v in magnitudes.split(",") if v.strip())
+    return {k: tuple(_number(v, k) for v in vs) for k, vs in values.items()}
+
+
+def _number(text: str, where: str) -> float | int:
+    try:
+        return int(text)
+    except ValueError:
+        try:
+            return float(text)
+        except ValueError:
+            raise ConfigError(f"--grid {where}: {text!r} is not a number") from None
+
+
+def corruption(
+    robot: Annotated[
+        str | None, typer.Option(help="Robot whose encoder input is corrupted (default: first robot).")
+    ] = None,
+    regime: Annotated[
+        str | None, typer.Option(help="deploy: feed the trained encoder; train: retrain per point.")
+    ] = None,
+    grid: Annotated[
+        list[str] | None, typer.Option(help="KIND=V1,V2 (repeatable; bias, noise, shift, clip_offset).")
+    ] = None,
+    jobs: Annotated[int | None, typer.Option("--jobs", "-j", help="Parallel units (default: number of cores).")] = None,
+    wait: Annotated[bool, typer.Option(help="Wait for the workspace lock instead of exiting.")] = False,
+    workspace: Annotated[
+        Path, typer.Option("--workspace", "-w", help="Workspace folder holding the store.")
+    ] = DEFAULT_WORKSPACE,
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="TOML configuration.")] = None,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", "-s", help="Override a parameter: stage.param=value.")
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only errors.")] = False,
+    graph: Annotated[str, typer.Option("--graph", help="Stage graph, module:ATTR.", hidden=True)] = SWEEP_GRAPH,
+) -> None:
+    """Retarget-corruption ablation: one robot's encoder input corrupted, alignment and phase per grid point."""
+    from rich.console import Console
+
+    from crossbfm.pipeline.api import open_pipeline
+    from crossbfm.pipeline.reporting import RichReporter
+
+    overrides: dict[str, Any] = {}
+    for text in set_ or []:
+        stage, param, value = parse_override(text)
+        overrides[f"{stage}.{param}"] = value
+    if robot is not None:
+        overrides["sweep.robot"] = robot
+    if regime is not None:
+        overrides["sweep.regime"] = regime
+    if grid:
+        overrides.update(grid_overrides(grid))
+    pipeline = open_pipeline(workspace, config, overrides, graph)
+    pipeline.run(until="sweep", jobs=jobs, wait=wait, reporter=RichReporter(quiet))
+    entry = pipeline.entry("sweep")
+    console = Console(quiet=quiet)
+    console.print(entry.file("corruption.md").read_text(), markup=False, highlight=False)
+    for name in ("corruption.csv", "corruption.png"):
+        console.print(f"{name}: {entry.file(name)}", markup=False, highlight=False)
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``sweep`` command group to the ``pipeline`` app."""
+    sweep_app = typer.Typer(no_args_is_help=True, help="Ablation sweeps over the encoder's input.")
+    sweep_app.command("corruption")(corruption)
+    app.add_typer(sweep_app, name="sweep")
