@@ -11,6 +11,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 TESTS_DIR = Path(__file__).parent
 GRAPH = "toy_stages:STAGES"
 
@@ -244,3 +246,19 @@ def test_planned_stage_refuses_to_run_and_default_run_stops_before_it(tmp_path):
     assert refused.returncode == 5
     assert "stage 'planned' is not implemented yet" in refused.stderr
     assert not (tmp_path / "store" / "planned").exists()  # nothing faked
+
+
+def test_set_values_are_typed_against_the_parameter_annotations():
+    from crossbfm.errors import ConfigError
+    from crossbfm.pipeline.config import build_params, parse_override
+    from crossbfm.stages.encoder import EncoderParams
+
+    _, _, fractions = parse_override("encoder.data_fractions=0.25,0.5")
+    assert build_params(EncoderParams, {"data_fractions": fractions}, "encoder").data_fractions == (0.25, 0.5)
+    _, _, hidden = parse_override("encoder.per_robot_hidden=none")
+    assert build_params(EncoderParams, {"per_robot_hidden": hidden}, "encoder").per_robot_hidden is None
+    assert build_params(EncoderParams, {"epochs": 3}, "encoder").epochs == 3
+    with pytest.raises(ConfigError, match="encoder.epochs: expected int"):
+        build_params(EncoderParams, {"epochs": 2.5}, "encoder")
+    with pytest.raises(ConfigError, match="encoder.device: 'tpu' is not one of"):
+        build_params(EncoderParams, {"device": "tpu"}, "encoder")

@@ -14,13 +14,15 @@ from __future__ import annotations
 
 import json
 import sys
+import warnings
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
 from crossbfm.errors import CrossBFMError, IntegrityError
-from crossbfm.pipeline.config import params_to_toml, parse_override
+from crossbfm.pipeline.cli_options import ConfigFile, Graph, Quiet, Sets, Workspace, open_from_options
+from crossbfm.pipeline.config import params_to_toml
 from crossbfm.pipeline.store import DEFAULT_WORKSPACE
 
 app = typer.Typer(
@@ -30,23 +32,6 @@ app = typer.Typer(
     epilog="Exit codes: 0 ok, 1 stage failed, 2 bad configuration, 3 workspace locked, "
     "4 verify found corruption, 5 stage not implemented, 130 interrupted.",
 )
-
-Workspace = Annotated[Path, typer.Option("--workspace", "-w", help="Workspace folder holding the store.")]
-ConfigFile = Annotated[Path | None, typer.Option("--config", "-c", help="TOML configuration (default: <workspace>/pipeline.toml).")]
-Sets = Annotated[list[str] | None, typer.Option("--set", "-s", help="Override a parameter: stage.param=value (repeatable).")]
-Graph = Annotated[str | None, typer.Option("--graph", help="Extension stage graph, module:ATTR.", hidden=True)]
-Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="Only errors.")]
-
-
-def _open(workspace: Path, config: Path | None, sets: list[str] | None, graph: str | None):
-    from crossbfm.pipeline.api import open_pipeline
-
-    overrides: dict[str, Any] = {}
-    for text in sets or []:
-        stage, param, value = parse_override(text)
-        overrides[f"{stage}.{param}"] = value
-    return open_pipeline(workspace, config, overrides, graph)
-
 
 def _console(quiet: bool = False):
     from rich.console import Console
@@ -71,7 +56,7 @@ def run(
     """Bring stages up to date, skipping everything whose content key is already in the store."""
     from crossbfm.pipeline.reporting import RichReporter, summarize_metrics
 
-    pipeline = _open(workspace, config, set_, graph)
+    pipeline = open_from_options(workspace, config, set_, graph)
     report = pipeline.run(until=until, from_=from_, only=only, force=tuple(force or ()), jobs=jobs, wait=wait, reporter=RichReporter(quiet))
     console = _console(quiet)
     for name, info in report.stages.items():
@@ -86,7 +71,7 @@ def status(workspace: Workspace = DEFAULT_WORKSPACE, config: ConfigFile = None, 
 
     table = Table("stage", "status", "key", "why")
     colours = {"fresh": "green", "stale": "yellow", "missing": "yellow", "corrupt": "red"}
-    for state in _open(workspace, config, set_, graph).status():
+    for state in open_from_options(workspace, config, set_, graph).status():
         colour = colours.get(state.status, "dim")
         table.add_row(state.stage, f"[{colour}]{state.status}[/{colour}]", state.key[:12], "; ".join(state.reasons))
     _console().print(table)
@@ -102,7 +87,7 @@ def show(
     graph: Graph = None,
 ) -> None:
     """A stage's manifest: parameters, outputs, metrics, units and lineage."""
-    info = _open(workspace, config, set_, graph).show(stage)
+    info = open_from_options(workspace, config, set_, graph).show(stage)
     if as_json:
         print(json.dumps(info, indent=1, sort_keys=True))
         return
@@ -141,7 +126,7 @@ def verify(
 
         verify_release_command(manifest, release_dir)
         return
-    problems = _open(workspace, None, None, graph).verify()
+    problems = open_from_options(workspace, None, None, graph).verify()
     if not problems:
         _console().print("all outputs match their manifests")
         return
@@ -158,7 +143,7 @@ def gc(
     graph: Graph = None,
 ) -> None:
     """Drop store entries and units the current configuration does not reference."""
-    removed = _open(workspace, config, set_, graph).gc(dry_run=dry_run)
+    removed = open_from_options(workspace, config, set_, graph).gc(dry_run=dry_run)
     verb = "would remove" if dry_run else "removed"
     _console().print(f"{verb} {len(removed)} store folders")
     for path in removed:
@@ -178,19 +163,51 @@ def stages(graph: Graph = None) -> None:
 
 
 @app.command()
+def robots() -> None:
+    """The shipped robot configs: where each model resolves from, joints, filled slots, key bodies."""
+    from rich.table import Table
+
+    from crossbfm.robots import available_robots, load_robot
+    from crossbfm.robots.resolve import resolve_model
+
+    table = Table("robot", "joints", "slots", "key bodies", "model (Menagerie folder/file)")
+    for name in available_robots():
+        config_ = load_robot(name)
+        try:
+            path = resolve_model(config_)
+            model = f"{path.parent.name}/{path.name}"
+        except CrossBFMError:
+            model = "[red]not found[/red] (add its folder to $CROSSBFM_ROBOT_PATH)"
+        key_bodies = sum(point is not None for point in config_.key_bodies)
+        table.add_row(name, str(len(config_.joint_slots)), f"{len({j.slot for j in config_.joint_slots})}/33", f"{key_bodies}/8", model)
+    _console().print(table)
+
+
+@app.command()
 def config(workspace: Workspace = DEFAULT_WORKSPACE, config: ConfigFile = None, set_: Sets = None, graph: Graph = None) -> None:
     """Print the resolved configuration as TOML (defaults + file + --set)."""
-    print(params_to_toml(_open(workspace, config, set_, graph).params))
+    print(params_to_toml(open_from_options(workspace, config, set_, graph).params))
 
 
-# extension commands: each feature module exposes register(app) adding its commands
-# (one import + call per module, e.g. `from crossbfm.viewer.cli import register as _view; _view(app)`)
-from crossbfm.viewer.cli import register as _view; _view(app)  # noqa: E402, E702, I001
-from crossbfm.release.cli import register as _release; _release(app)  # noqa: E402, E702, I001
-from crossbfm.sweeps.cli import register as _sweeps; _sweeps(app)  # noqa: E402, E702, I001
+def _register_feature_commands() -> None:
+    """Feature packages add their commands (view, release, sweep) through a register(app) hook."""
+    from crossbfm.release.cli import register as register_release
+    from crossbfm.sweeps.cli import register as register_sweeps
+    from crossbfm.viewer.cli import register as register_viewer
+
+    for register in (register_viewer, register_release, register_sweeps):
+        register(app)
+
+
+_register_feature_commands()
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"warning: {message}", file=sys.stderr)
 
 
 def main() -> None:
+    warnings.showwarning = _show_warning  # stages warn in words (a robot left out), not source lines
     try:
         app(standalone_mode=False)
     except CrossBFMError as exc:

@@ -45,11 +45,15 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     stage, dot, param = key.strip().partition(".")
     if not sep or not dot or not stage or not param:
         raise ConfigError(f"--set expects stage.param=value, got {text!r}")
+    return stage, param, _toml_literal(raw.strip())
+
+
+def _toml_literal(text: str) -> Any:
+    """``text`` read as a TOML value (``3``, ``0.5``, ``true``, ``["a"]``), else the plain string."""
     try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    return stage, param, value
+        return text
 
 
 def _coerce(value: Any, annotation: Any, where: str) -> Any:
@@ -71,8 +75,8 @@ def _coerce(value: Any, annotation: Any, where: str) -> Any:
             raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(repr, args))}")
         return value
     if origin is tuple:
-        if isinstance(value, str):
-            value = [v.strip() for v in value.split(",") if v.strip()]
+        if isinstance(value, str):  # "g1,t1" or "0.25,0.5": each item read like a --set value
+            value = [_toml_literal(v.strip()) for v in value.split(",") if v.strip()]
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
         item_type = args[0] if args else Any

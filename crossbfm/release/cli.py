@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 
+from crossbfm.pipeline.cli_options import ConfigFile, Sets, Workspace, open_from_options
 from crossbfm.pipeline.store import DEFAULT_WORKSPACE
 
 DEFAULT_RELEASE_DIR = Path("releases")
@@ -16,20 +17,14 @@ DEFAULT_RELEASE_DIR = Path("releases")
 def release(
     name: Annotated[str, typer.Argument(help="Release name (crossbfm-v1): the folder and manifests/NAME.json.")],
     out_dir: Annotated[Path, typer.Option("--dir", help="Where the release folder and manifests/ go.")] = DEFAULT_RELEASE_DIR,
-    workspace: Annotated[Path, typer.Option("--workspace", "-w", help="Workspace folder holding the store.")] = DEFAULT_WORKSPACE,
-    config: Annotated[Path | None, typer.Option("--config", "-c", help="TOML configuration.")] = None,
-    set_: Annotated[list[str] | None, typer.Option("--set", "-s", help="Override a parameter: stage.param=value.")] = None,
+    workspace: Workspace = DEFAULT_WORKSPACE,
+    config: ConfigFile = None,
+    set_: Sets = None,
 ) -> None:
     """Build a versioned dataset (MCAP corpus, latents, BeyondMimic NPZ, configs, splits, metrics) from the store."""
-    from crossbfm.pipeline.api import open_pipeline
-    from crossbfm.pipeline.config import parse_override
     from crossbfm.release.build import build_release
 
-    overrides = {}
-    for text in set_ or []:
-        stage, param, value = parse_override(text)
-        overrides[f"{stage}.{param}"] = value
-    result = build_release(open_pipeline(workspace, config, overrides), name, out_dir)
+    result = build_release(open_from_options(workspace, config, set_), name, out_dir)
     typer.echo(
         f"release {result.name}: {len(result.clips)} clips x {len(result.robots)} robots ({', '.join(result.robots)}), "
         f"{result.frames} frames per robot, {result.files} files, {result.bytes:,} bytes\n"

@@ -10,13 +10,12 @@ configured or default grid is used). Kinds: ``bias`` (multiples of 0.027 rad rms
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
 from crossbfm.errors import ConfigError
-from crossbfm.pipeline.config import parse_override
+from crossbfm.pipeline.cli_options import ConfigFile, Quiet, Sets, Workspace, open_from_options
 from crossbfm.pipeline.store import DEFAULT_WORKSPACE
 
 SWEEP_GRAPH = "crossbfm.sweeps.graph:SWEEP_STAGES"
@@ -57,33 +56,25 @@ def corruption(
     ] = None,
     jobs: Annotated[int | None, typer.Option("--jobs", "-j", help="Parallel units (default: number of cores).")] = None,
     wait: Annotated[bool, typer.Option(help="Wait for the workspace lock instead of exiting.")] = False,
-    workspace: Annotated[
-        Path, typer.Option("--workspace", "-w", help="Workspace folder holding the store.")
-    ] = DEFAULT_WORKSPACE,
-    config: Annotated[Path | None, typer.Option("--config", "-c", help="TOML configuration.")] = None,
-    set_: Annotated[
-        list[str] | None, typer.Option("--set", "-s", help="Override a parameter: stage.param=value.")
-    ] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only errors.")] = False,
+    workspace: Workspace = DEFAULT_WORKSPACE,
+    config: ConfigFile = None,
+    set_: Sets = None,
+    quiet: Quiet = False,
     graph: Annotated[str, typer.Option("--graph", help="Stage graph, module:ATTR.", hidden=True)] = SWEEP_GRAPH,
 ) -> None:
     """Retarget-corruption ablation: one robot's encoder input corrupted, alignment and phase per grid point."""
     from rich.console import Console
 
-    from crossbfm.pipeline.api import open_pipeline
     from crossbfm.pipeline.reporting import RichReporter
 
     overrides: dict[str, Any] = {}
-    for text in set_ or []:
-        stage, param, value = parse_override(text)
-        overrides[f"{stage}.{param}"] = value
     if robot is not None:
         overrides["sweep.robot"] = robot
     if regime is not None:
         overrides["sweep.regime"] = regime
     if grid:
         overrides.update(grid_overrides(grid))
-    pipeline = open_pipeline(workspace, config, overrides, graph)
+    pipeline = open_from_options(workspace, config, set_, graph, command_overrides=overrides)
     pipeline.run(until="sweep", jobs=jobs, wait=wait, reporter=RichReporter(quiet))
     entry = pipeline.entry("sweep")
     console = Console(quiet=quiet)

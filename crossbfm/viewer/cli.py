@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from crossbfm.pipeline.cli_options import ConfigFile, Sets, Workspace, open_from_options
 from crossbfm.pipeline.store import DEFAULT_WORKSPACE
 
 
@@ -14,20 +15,14 @@ def view(
     clip: Annotated[str | None, typer.Option(help="Clip to show (default: the first ingested clip).")] = None,
     robots: Annotated[list[str] | None, typer.Option("--robots", "-r", help="Robots to show: repeat or comma-separate (default: all retargeted).")] = None,
     save: Annotated[Path | None, typer.Option(help="Write the recording to this .rrd instead of opening a viewer.")] = None,
-    workspace: Annotated[Path, typer.Option("--workspace", "-w", help="Workspace folder holding the store.")] = DEFAULT_WORKSPACE,
-    config: Annotated[Path | None, typer.Option("--config", "-c", help="TOML configuration.")] = None,
-    set_: Annotated[list[str] | None, typer.Option("--set", "-s", help="Override a parameter: stage.param=value.")] = None,
+    workspace: Workspace = DEFAULT_WORKSPACE,
+    config: ConfigFile = None,
+    set_: Sets = None,
 ) -> None:
     """Show the human and every robot posed per frame, side by side in rerun (an .rrd without a display)."""
-    from crossbfm.pipeline.api import open_pipeline
-    from crossbfm.pipeline.config import parse_override
     from crossbfm.viewer import load_view_clip, show_clip
 
-    overrides = {}
-    for text in set_ or []:
-        stage, param, value = parse_override(text)
-        overrides[f"{stage}.{param}"] = value
-    pipeline = open_pipeline(workspace, config, overrides)
+    pipeline = open_from_options(workspace, config, set_)
     chosen = tuple(name for value in robots or () for name in value.split(",") if name)
     clip_view = load_view_clip(pipeline, clip, chosen)
     written = show_clip(clip_view, save)
