@@ -262,3 +262,16 @@ def test_set_values_are_typed_against_the_parameter_annotations():
         build_params(EncoderParams, {"epochs": 2.5}, "encoder")
     with pytest.raises(ConfigError, match="encoder.device: 'tpu' is not one of"):
         build_params(EncoderParams, {"device": "tpu"}, "encoder")
+
+
+def test_code_fingerprints_do_not_depend_on_the_process_hash_seed():
+    code = (
+        "from crossbfm.pipeline.fingerprint import code_fingerprint, code_modules;"
+        "import crossbfm.pipeline.registry as r;"
+        "print([(s.name, code_fingerprint(s.__module__), len(code_modules(s.__module__))) for s in r.DEFAULT_STAGES])"
+    )
+    outputs = set()
+    for seed in map(str, range(8)):  # the traversal once depended on set order: seed 6 showed it
+        env = _env() | {"PYTHONHASHSEED": seed}
+        outputs.add(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout)
+    assert len(outputs) == 1

@@ -22,12 +22,12 @@ OVERRIDES = {
     "retarget.robots": ("g1", "t1", "h1"),
     "label.fb_steps": 150,
     "label.fb_batch_size": 128,
-    "encoder.epochs": 8,
+    "encoder.epochs": 40,
     "encoder.hidden": 64,
     "encoder.layers": 2,
     "encoder.heads": 4,
     "encoder.batch_windows": 8,
-    "encoder.validate_every_epochs": 4,
+    "encoder.validate_every_epochs": 20,
 }
 
 
@@ -104,5 +104,6 @@ def test_metrics_are_plausible(built):
 
     encoder = manifests["encoder"]["metrics"]
     for robot in ("g1", "t1", "h1"):
-        # a small budget, but the encoder must beat the random-latent baseline on held-out clips
+        # a tiny budget (40 epochs, H=64, 2 min of motion; about 0.24 here against 0.04 random), but
+        # the encoder must clearly beat the random-latent baseline on held-out clips
         assert encoder["alignment"][robot] > encoder["alignment_random"][robot] + 0.2, encoder

@@ -117,18 +117,20 @@ def _module_closure(module: str) -> dict[str, str]:
     """
     roots = frozenset({ROOT_PACKAGE, module.split(".")[0]})
     closure: dict[str, str] = {}
+    followed: set[str] = set()
     pending = [(module, True)]
     while pending:
         name, follow = pending.pop()
-        if name in closure or (found := _module_source(name)) is None:
+        if (name in closure and (not follow or name in followed)) or (found := _module_source(name)) is None:
             continue  # `from crossbfm.x import function` also proposes "crossbfm.x.function"
         path, source = found
         tree = ast.parse(source, filename=str(path))
         closure[name] = sha256_bytes(ast.dump(tree).encode())
-        if follow:
+        if follow:  # a module seen first as a parent may be imported for real later: follow it then
+            followed.add(name)
             parts = name.split(".")
             pending.extend((".".join(parts[:i]), False) for i in range(1, len(parts)))
-            pending.extend((m, True) for m in _imported_modules(name, path, tree, roots))
+            pending.extend((m, True) for m in sorted(_imported_modules(name, path, tree, roots)))
     return closure
 
 

@@ -35,9 +35,20 @@ class SilentReporter:
         pass
 
 
+def flatten_scalars(metrics: Mapping[str, Any], prefix: str = "") -> list[tuple[str, int | float]]:
+    """``[("alignment.g1", 0.55), ...]``: the numbers in nested metric tables, dotted names."""
+    items: list[tuple[str, int | float]] = []
+    for key, value in metrics.items():
+        if isinstance(value, Mapping):
+            items.extend(flatten_scalars(value, f"{prefix}{key}."))
+        elif isinstance(value, int | float) and not isinstance(value, bool):
+            items.append((f"{prefix}{key}", value))
+    return items
+
+
 def summarize_metrics(metrics: Mapping[str, Any], limit: int = 8) -> str:
-    """The scalar metrics of a stage, ``name=value`` separated by spaces (first ``limit``)."""
-    items = [(k, v) for k, v in metrics.items() if isinstance(v, int | float) and not isinstance(v, bool)]
+    """A stage's numeric metrics, ``name=value`` separated by spaces (the first ``limit``)."""
+    items = flatten_scalars(metrics)
     text = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in items[:limit])
     return text + (" ..." if len(items) > limit else "")
 
