@@ -50,6 +50,14 @@ def bench_noop(units: int, repeats: int) -> dict[str, float]:
             "cli_import_s": import_s, "overhead_beyond_startup_s": noop_s - python_s}
 
 
+def bench_noop_real(workspace: Path, repeats: int) -> dict[str, float]:
+    """No-op ``pipeline run --until encoder`` on a real workspace the caller built (all cached)."""
+    cmd = [sys.executable, "-m", "crossbfm.pipeline.cli", "run", "--until", "encoder", "-w", str(workspace), "-q"]
+    env = dict(os.environ)
+    subprocess.run(cmd, env=env, check=True, capture_output=True)  # must already be fresh: this is cheap
+    return {"real_noop_run_s": _timed(cmd, env, repeats)}
+
+
 def bench_hash(megabytes: int, repeats: int) -> dict[str, float]:
     with tempfile.NamedTemporaryFile(dir=ROOT, prefix=".hashbench-") as f:
         block = os.urandom(1 << 20)
@@ -75,15 +83,23 @@ def main() -> None:
     parser.add_argument("--units", type=int, default=256, help="items in the toy source stage")
     parser.add_argument("--hash-mb", type=int, default=1024)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--workspace", type=Path, help="also time a no-op run on this built default workspace")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
 
     noop = bench_noop(args.units, args.repeats)
     hashing = bench_hash(args.hash_mb, max(2, args.repeats // 2))
+    if args.workspace:
+        noop.update(bench_noop_real(args.workspace, args.repeats))
     rows = [
         ("no-op run, cached", f"{noop['noop_run_s']:.3f} s", f"python -c pass {noop['python_startup_s']:.3f} s",
          f"+{noop['overhead_beyond_startup_s']:.3f} s", "< 1 s beyond start-up"),
         ("  (import crossbfm.pipeline.cli)", f"{noop['cli_import_s']:.3f} s", "", "", ""),
+    ]
+    if "real_noop_run_s" in noop:
+        rows.append(("no-op run, default workspace", f"{noop['real_noop_run_s']:.3f} s", f"python -c pass {noop['python_startup_s']:.3f} s",
+                     f"+{noop['real_noop_run_s'] - noop['python_startup_s']:.3f} s", "< 1 s beyond start-up"))
+    rows += [
         ("sha256 throughput", f"{hashing['ours_mb_s']:.0f} MB/s", f"sha256sum {hashing['sha256sum_mb_s']:.0f} MB/s",
          f"x{hashing['ours_mb_s'] / hashing['sha256sum_mb_s']:.2f}", ">= 1000 MB/s"),
     ]

@@ -123,9 +123,9 @@ def test_leave_one_robot_out_scores_the_held_out_robot(corpus, tmp_path):
 @pytest.mark.slow
 def test_stage_defaults_learn_at_paper_size(tmp_path):
     """H = 256, lr 2e-4, 22 windows x 3 robots, the stage's 20 epochs: about 80 steps here."""
-    from crossbfm.stages.encoder import EncoderParams, EncoderStage
+    from crossbfm.stages.encoder import EncoderParams, encoder_configs
 
-    model_config, config = EncoderStage._configs(EncoderParams(device="cpu"))
+    model_config, config = encoder_configs(EncoderParams(device="cpu"))
     assert model_config == EncoderConfig() and config.epochs == 20
     corpus = synthetic_corpus(train_clips=8, validation_clips=2, frames=640, seed=5)
     spec = plan_variants(corpus.robots, model_config)[0]

@@ -54,7 +54,7 @@ class TorchBackwardSource(SourceBFM):
     def backward(self, obs: np.ndarray) -> np.ndarray:
         import torch
 
-        from crossbfm.bfm.networks import DeterministicTorch
+        from crossbfm.determinism import DeterministicTorch
 
         obs = np.asarray(obs, dtype=np.float32)
         if obs.ndim != 2 or obs.shape[1] != self.builder.obs_dim:

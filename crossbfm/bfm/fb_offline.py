@@ -124,7 +124,8 @@ def train_fb(corpus: TransitionCorpus, config: FBTrainingConfig, show_progress: 
     import torch
     from rich.progress import track
 
-    from crossbfm.bfm.networks import BackwardModel, DeterministicTorch, ForwardMap
+    from crossbfm.bfm.networks import BackwardModel, ForwardMap
+    from crossbfm.determinism import DeterministicTorch
 
     rows = corpus.transition_rows()
     if len(rows) < 2:

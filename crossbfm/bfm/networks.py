@@ -16,22 +16,6 @@ from torch import nn
 from crossbfm.bfm.g1_obs import PRIVILEGED_DIM, STATE_DIM
 
 
-class DeterministicTorch:
-    """Deterministic kernels and a fixed thread count inside the block; previous settings restored."""
-
-    def __init__(self, threads: int):
-        self.threads = threads
-
-    def __enter__(self) -> None:
-        self._saved = (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled())
-        torch.set_num_threads(self.threads)
-        torch.use_deterministic_algorithms(True)
-
-    def __exit__(self, *_: object) -> None:
-        torch.set_num_threads(self._saved[0])
-        torch.use_deterministic_algorithms(self._saved[1])
-
-
 def project_z(z: torch.Tensor) -> torch.Tensor:
     """Latents (..., d) onto the sphere of radius sqrt(d) (BFM-Zero's ``project_z``)."""
     return math.sqrt(z.shape[-1]) * nn.functional.normalize(z, dim=-1)

@@ -67,6 +67,8 @@ class EncoderParams(Params):
     validate_every_epochs: int = 5
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = "auto"
+    threads: int = 2
+    """CPU threads for training and inference; results are byte-identical for equal values."""
     robots: tuple[str, ...] = ()
     """Robots to use (empty: every robot of the align stage)."""
     unified: bool = True
@@ -90,7 +92,7 @@ class EncoderStage(Stage):
 
     def validate(self, ctx: StageContext) -> None:
         self._variants(ctx)
-        self._configs(ctx.params)
+        encoder_configs(ctx.params)
 
     def units(self, ctx: StageContext) -> Sequence[UnitSpec]:
         align_units = ctx.input("align").unit_names
@@ -109,16 +111,18 @@ class EncoderStage(Stage):
         return specs
 
     def run_unit(self, ctx: StageContext, unit: UnitSpec, out_dir: Path) -> Mapping[str, object]:
+        from crossbfm.determinism import DeterministicTorch
         from crossbfm.encoder.run import run_variant
 
         variant = next(v for v in self._variants(ctx) if v.name == unit.name)
         robots = sorted(set(variant.train_robots) | set(variant.eval_robots))
         corpus, fps_hz = load_corpus(ctx, robots)
-        _, train_config = self._configs(ctx.params)
+        _, train_config = encoder_configs(ctx.params)
         # ctx.scratch_dir is keyed by the unit key: an interrupted unit resumes from its last epoch
-        return run_variant(
-            corpus, variant, train_config, scratch_dir=ctx.scratch_dir, out_dir=out_dir, fps_hz=fps_hz, progress=True
-        )
+        with DeterministicTorch(ctx.params.threads):
+            return run_variant(
+                corpus, variant, train_config, scratch_dir=ctx.scratch_dir, out_dir=out_dir, fps_hz=fps_hz, progress=True
+            )
 
     def finalize(self, ctx: StageContext, units: Mapping[str, UnitRecord], out_dir: Path) -> Mapping[str, object]:
         from crossbfm.encoder.run import write_json
@@ -152,7 +156,7 @@ class EncoderStage(Stage):
         unknown = sorted(set(p.robots) - set(available))
         if unknown:
             raise ConfigError(f"encoder.robots {unknown} are not in the align stage; robots there: {available}")
-        model, _ = self._configs(p)
+        model, _ = encoder_configs(p)
         return plan_variants(
             p.robots or available,
             model,
@@ -164,27 +168,28 @@ class EncoderStage(Stage):
             bidirectional=p.bidirectional,
         )
 
-    @staticmethod
-    def _configs(p: EncoderParams) -> tuple[EncoderConfig, TrainConfig]:
-        from crossbfm.encoder.model import EncoderConfig
-        from crossbfm.encoder.train import TrainConfig
 
-        model = EncoderConfig(hidden=p.hidden, layers=p.layers, heads=p.heads)
-        if p.context_frames > model.max_len or p.window_frames > model.max_len:
-            raise ConfigError(f"encoder window/context frames must be <= max_len={model.max_len}")
-        train = TrainConfig(
-            epochs=p.epochs,
-            batch_windows=p.batch_windows,
-            window_frames=p.window_frames,
-            learning_rate=p.learning_rate,
-            weight_decay=p.weight_decay,
-            grad_clip_norm=p.grad_clip_norm,
-            validate_every_epochs=p.validate_every_epochs,
-            context_frames=p.context_frames,
-            seed=p.seed,
-            device=p.device,
-        )
-        return model, train
+def encoder_configs(p: EncoderParams) -> tuple[EncoderConfig, TrainConfig]:
+    """The model and training configurations the encoder parameters describe (the sweeps reuse them)."""
+    from crossbfm.encoder.model import EncoderConfig
+    from crossbfm.encoder.train import TrainConfig
+
+    model = EncoderConfig(hidden=p.hidden, layers=p.layers, heads=p.heads)
+    if p.context_frames > model.max_len or p.window_frames > model.max_len:
+        raise ConfigError(f"encoder window/context frames must be <= max_len={model.max_len}")
+    train = TrainConfig(
+        epochs=p.epochs,
+        batch_windows=p.batch_windows,
+        window_frames=p.window_frames,
+        learning_rate=p.learning_rate,
+        weight_decay=p.weight_decay,
+        grad_clip_norm=p.grad_clip_norm,
+        validate_every_epochs=p.validate_every_epochs,
+        context_frames=p.context_frames,
+        seed=p.seed,
+        device=p.device,
+    )
+    return model, train
 
 
 def _split_align_unit(name: str) -> tuple[str, str]:

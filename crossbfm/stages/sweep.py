@@ -114,9 +114,10 @@ class SweepStage(Stage):
         return specs
 
     def run_unit(self, ctx: StageContext, unit: UnitSpec, out_dir: Path) -> Mapping[str, object]:
+        from crossbfm.determinism import DeterministicTorch
         from crossbfm.encoder.checkpoint import load_encoder, save_encoder
         from crossbfm.encoder.run import write_json
-        from crossbfm.stages.encoder import EncoderStage, load_corpus
+        from crossbfm.stages.encoder import encoder_configs, load_corpus
         from crossbfm.sweeps.evaluate import deploy_point, train_point
 
         p: SweepParams = ctx.params
@@ -125,21 +126,23 @@ class SweepStage(Stage):
         robot = spec["robot"]
         train_robots = self._train_robots(ctx)
         corpus, fps_hz = load_corpus(ctx, (robot,) if p.regime == "deploy" else train_robots)
-        model_config, train_config = EncoderStage._configs(encoder_params(ctx))
+        trained_with = encoder_params(ctx)
+        model_config, train_config = encoder_configs(trained_with)
         common = dict(
             max_phase_offset=p.max_phase_offset_frames, seed=p.seed, fps_hz=fps_hz, bias_rms_rad=p.bias_rms_rad
         )
-        if p.regime == "deploy":
-            model = load_encoder(ctx.input("encoder").unit_dir(ENCODER_VARIANT) / "encoder.safetensors")
-            metrics = deploy_point(
-                model, corpus, robot, corruption, context_frames=train_config.context_frames, **common
-            )
-        else:
-            model, metrics = train_point(
-                corpus, robot, corruption, model_config=model_config, train_config=train_config,
-                train_robots=train_robots, run_dir=ctx.scratch_dir, progress=True, **common,
-            )  # fmt: skip
-            save_encoder(model, out_dir / "encoder.safetensors")
+        with DeterministicTorch(trained_with.threads):  # the encoder stage's thread count: same bits
+            if p.regime == "deploy":
+                model = load_encoder(ctx.input("encoder").unit_dir(ENCODER_VARIANT) / "encoder.safetensors")
+                metrics = deploy_point(
+                    model, corpus, robot, corruption, context_frames=train_config.context_frames, **common
+                )
+            else:
+                model, metrics = train_point(
+                    corpus, robot, corruption, model_config=model_config, train_config=train_config,
+                    train_robots=train_robots, run_dir=ctx.scratch_dir, progress=True, **common,
+                )  # fmt: skip
+                save_encoder(model, out_dir / "encoder.safetensors")
         metrics = {**spec, "corruption": unit.name, **metrics}
         write_json(metrics, out_dir / POINT_FILE)
         return metrics
