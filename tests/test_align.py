@@ -106,3 +106,17 @@ def test_phase_scan_recovers_a_shift_exactly(delta):
     assert best == delta
     assert cosine == pytest.approx(1.0, abs=1e-9)
     assert len(scores) == 31
+
+
+def test_timeline_mismatch_is_refused_naming_clip_robot_and_frame(tmp_path):
+    from crossbfm.errors import InputError
+    from crossbfm.stages.align import _check_timeline
+
+    human = np.arange(10, dtype=np.int64) * 33_333_333
+    _check_timeline(human, human.copy(), "walk1_subject1", "t1", tmp_path / "motion.mcap")  # same timeline: fine
+    with pytest.raises(InputError, match=r"clip 'walk1_subject1' robot 't1' has 9 frames but the human clip has 10"):
+        _check_timeline(human, human[:9], "walk1_subject1", "t1", tmp_path / "motion.mcap")
+    shifted = human.copy()
+    shifted[4:] += 1
+    with pytest.raises(InputError, match=r"frame 4 is at 133333333 ns but the human frame is at 133333332 ns \(6 frames differ\)"):
+        _check_timeline(human, shifted, "walk1_subject1", "t1", tmp_path / "motion.mcap")
