@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from crossbfm.datasets.timeline import ClipTimeline
 from crossbfm.rotations import quat_mul, quat_rotate
 
 
@@ -110,7 +111,7 @@ class Skeleton:
 
 
 @dataclass(frozen=True, eq=False)
-class HumanMotion:
+class HumanMotion(ClipTimeline):
     """One clip of human motion in the world frame (Z-up metres, ``wxyz`` quaternions).
 
     Attributes:
@@ -156,16 +157,6 @@ class HumanMotion:
     def duration_s(self) -> float:
         """Time spanned by the frames, ``num_frames / fps`` (each frame lasts ``dt_s``)."""
         return self.num_frames / self.fps
-
-    @property
-    def frame_indices(self) -> np.ndarray:
-        """``(T,)`` int64 index of every frame in the source clip."""
-        return np.arange(self.start_frame, self.start_frame + self.num_frames, dtype=np.int64)
-
-    @property
-    def timestamps_s(self) -> np.ndarray:
-        """``(T,)`` time of every frame from the clip's start [s]."""
-        return self.frame_indices / self.fps
 
     @property
     def root_pos_w(self) -> np.ndarray:

@@ -20,6 +20,7 @@ import numpy as np
 
 from crossbfm.datasets.human_mcap import frame_log_time_ns
 from crossbfm.datasets.mcap_io import Field, McapReader, McapWriter, MessageType
+from crossbfm.datasets.timeline import ClipTimeline
 from crossbfm.errors import InputError
 
 MOTION_TOPIC = "/robot/motion"
@@ -39,7 +40,7 @@ ROBOT_FRAME = MessageType(
 
 
 @dataclass(frozen=True, eq=False)
-class RobotMotion:
+class RobotMotion(ClipTimeline):
     """A robot motion on a human clip's timeline.
 
     Attributes:
@@ -62,14 +63,6 @@ class RobotMotion:
     @property
     def num_frames(self) -> int:
         return self.qpos.shape[0]
-
-    @property
-    def frame_indices(self) -> np.ndarray:
-        return np.arange(self.start_frame, self.start_frame + self.num_frames, dtype=np.int64)
-
-    @property
-    def timestamps_s(self) -> np.ndarray:
-        return self.frame_indices / self.fps
 
     @property
     def root_pos_w(self) -> np.ndarray:
