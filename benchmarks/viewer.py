@@ -31,8 +31,8 @@ sys.path.insert(0, str(ROOT))
 
 from crossbfm.datasets.bvh import bvh_to_motion  # noqa: E402
 from crossbfm.datasets.synthetic import BEHAVIOURS, SyntheticCorpusConfig, generate_clip  # noqa: E402
-from crossbfm.release.kinematics import body_poses_w  # noqa: E402
 from crossbfm.robots import compile_robot  # noqa: E402
+from crossbfm.robots.kinematics import body_poses_w  # noqa: E402
 from crossbfm.robots.slots import JOINT_SLOTS  # noqa: E402
 from crossbfm.rotations import wxyz_to_xyzw  # noqa: E402
 from crossbfm.viewer.data import RobotTrack, ViewClip  # noqa: E402

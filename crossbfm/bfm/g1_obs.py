@@ -31,6 +31,7 @@ from typing import Literal
 import numpy as np
 
 from crossbfm.errors import InputError
+from crossbfm.robots.kinematics import body_trajectories_w
 from crossbfm.rotations import (
     heading_quat,
     quat_conj,
@@ -116,8 +117,6 @@ class G1ObservationBuilder:
     obs_dim = OBS_DIM
 
     def __init__(self, config: G1ObservationConfig | None = None, model=None):
-        import mujoco
-
         from crossbfm.bfm.g1_model import load_g1_model
 
         self.config = config or G1ObservationConfig()
@@ -138,34 +137,21 @@ class G1ObservationBuilder:
                 f"default_dof_pos_rad needs {NUM_JOINTS} values, got {len(self.config.default_dof_pos_rad)}"
             )
         self._head_parent = G1_BODY_NAMES.index(self.config.head_parent_body)
-        self._data = mujoco.MjData(m)
-        self._mujoco = mujoco
 
     def body_states(self, qpos: np.ndarray, qvel: np.ndarray) -> BodyStates:
         """World-frame poses and velocities of the 31 bodies for every frame of (T, 36)/(T, 35)."""
-        mj, m, d = self._mujoco, self.model, self._data
-        num_frames = len(qpos)
-        pos = np.empty((num_frames, 30, 3))
-        quat = np.empty((num_frames, 30, 4))
-        cvel = np.empty((num_frames, 30, 6))  # [angular, linear] at the root subtree's COM, world axes
-        com = np.empty((num_frames, 1, 3))
-        for t in range(num_frames):
-            d.qpos[:] = qpos[t]
-            d.qvel[:] = qvel[t]
-            mj.mj_kinematics(m, d)
-            mj.mj_comPos(m, d)
-            mj.mj_comVel(m, d)
-            pos[t] = d.xpos[1:]
-            quat[t] = d.xquat[1:]
-            cvel[t] = d.cvel[1:]
-            com[t, 0] = d.subtree_com[1]
+        links = body_trajectories_w(self.model, qpos, qvel, where="G1 motion")
+        pos, quat = links.body_pos_w, links.body_quat_w
+        ang_vel, lin_vel = links.body_ang_vel_w, links.body_lin_vel_w
         head = self._head_parent
         head_pos = pos[:, head] + quat_rotate(quat[:, head], np.asarray(self.config.head_offset_m))
         pos = np.concatenate([pos, head_pos[:, None]], axis=1)
         quat = np.concatenate([quat, quat[:, head : head + 1]], axis=1)
-        cvel = np.concatenate([cvel, cvel[:, head : head + 1]], axis=1)
-        ang_vel = cvel[..., :3]
-        lin_vel = cvel[..., 3:] + np.cross(ang_vel, pos - com)  # rigid-body velocity at each origin
+        # the virtual head is rigidly attached to its parent: same angular velocity, lever-arm linear
+        head_ang = ang_vel[:, head]
+        head_lin = lin_vel[:, head] + np.cross(head_ang, head_pos - links.body_pos_w[:, head])
+        ang_vel = np.concatenate([ang_vel, head_ang[:, None]], axis=1)
+        lin_vel = np.concatenate([lin_vel, head_lin[:, None]], axis=1)
         return BodyStates(pos_w=pos, quat_wxyz_w=quat, lin_vel_w=lin_vel, ang_vel_w=ang_vel)
 
     def build(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from crossbfm.release.kinematics import body_trajectories_w
+from crossbfm.robots.kinematics import body_trajectories_w
 
 ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from crossbfm.release.kinematics import body_poses_w
+from crossbfm.robots.kinematics import body_poses_w
 from crossbfm.robots.slots import ARM_SLOTS, HEAD_SLOTS, JOINT_SLOTS, LEG_SLOTS, WAIST_SLOTS
 from crossbfm.rotations import quat_rotate, quat_to_matrix, wxyz_to_xyzw
 from crossbfm.viewer.data import ViewClip

@@ -1,8 +1,8 @@
 """Body trajectories of a robot motion from its ``qpos`` / ``qvel``, computed by MuJoCo.
 
 One place turns joint-space motion into per-body world poses and velocities: the viewer poses
-its meshes with :func:`body_poses_w`, the release's BeyondMimic export adds the velocities
-(:func:`body_trajectories_w`). Bodies are the model's bodies in MuJoCo order without the world
+its meshes with :func:`body_poses_w`; the release's BeyondMimic export and the BFM-Zero
+observation builder use :func:`body_trajectories_w`. Bodies are the model's bodies in MuJoCo order without the world
 body (index ``b`` here is MuJoCo body ``b + 1``).
 """
 
@@ -67,9 +67,10 @@ def body_poses_w(model, qpos: np.ndarray, where: str = "motion") -> BodyTrajecto
 def body_trajectories_w(model, qpos: np.ndarray, qvel: np.ndarray, where: str = "motion") -> BodyTrajectories:
     """Poses and velocities of every body: ``qpos (T, nq)``, ``qvel (T, nv)``.
 
-    Velocities are MuJoCo's: ``mj_objectVelocity`` of the body frame (``mjOBJ_XBODY``: at the body
-    origin, world orientation) after ``mj_kinematics``, ``mj_comPos`` and ``mj_comVel``, so they
-    follow ``qvel`` exactly (the link velocities mjlab's motion files hold).
+    Velocities are MuJoCo's body-frame-origin velocities in world axes (what ``mj_objectVelocity``
+    gives for ``mjOBJ_XBODY``, the link velocities mjlab's motion files hold): from ``cvel`` after
+    ``mj_kinematics``, ``mj_comPos`` and ``mj_comVel``, moved from the subtree centre of mass of
+    each body's root to the body origin, ``v_origin = v_com + ω × (x_origin - x_com)``.
     """
     import mujoco
 
@@ -79,11 +80,11 @@ def body_trajectories_w(model, qpos: np.ndarray, qvel: np.ndarray, where: str = 
         raise InputError(f"{where}: qvel must be ({len(qpos)}, {model.nv}), got {qvel.shape}")
     data = mujoco.MjData(model)
     num_frames, num_bodies = len(qpos), model.nbody - 1
+    root_of_body = model.body_rootid[1:]
     pos = np.empty((num_frames, num_bodies, 3))
     quat = np.empty((num_frames, num_bodies, 4))
-    lin = np.empty((num_frames, num_bodies, 3))
-    ang = np.empty((num_frames, num_bodies, 3))
-    velocity = np.empty(6)  # [angular, linear]
+    cvel = np.empty((num_frames, num_bodies, 6))  # [angular, linear] at the root subtree's COM
+    com = np.empty((num_frames, num_bodies, 3))
     for t in range(num_frames):
         data.qpos[:] = qpos[t]
         data.qvel[:] = qvel[t]
@@ -92,8 +93,8 @@ def body_trajectories_w(model, qpos: np.ndarray, qvel: np.ndarray, where: str = 
         mujoco.mj_comVel(model, data)
         pos[t] = data.xpos[1:]
         quat[t] = data.xquat[1:]
-        for b in range(1, model.nbody):
-            mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_XBODY, b, velocity, 0)
-            ang[t, b - 1] = velocity[:3]
-            lin[t, b - 1] = velocity[3:]
+        cvel[t] = data.cvel[1:]
+        com[t] = data.subtree_com[root_of_body]
+    ang = cvel[..., :3]
+    lin = cvel[..., 3:] + np.cross(ang, pos - com)
     return BodyTrajectories(body_names(model), pos, quat, lin, ang)
