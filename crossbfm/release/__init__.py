@@ -8,7 +8,7 @@ Public API::
 
 Also :func:`crossbfm.release.motion_npz.motion_arrays` / ``write_npz`` (the mjlab / BeyondMimic
 motion layout) and :mod:`crossbfm.release.kinematics` (body poses and velocities by MuJoCo).
-CLI: ``pipeline release NAME [--dir OUT]``, ``pipeline verify OUT/manifests/NAME.json --dir OUT/NAME``.
+CLI: ``pipeline release NAME [--dir releases] [--manifests manifests]``, ``pipeline verify manifests/NAME.json --dir releases/NAME``.
 """
 
 from __future__ import annotations

@@ -134,8 +134,9 @@ def _metrics(entries: dict[str, StageEntry], clips: list[str], robots: list[str]
     return {"retarget_units": per_unit, "stages": {stage: dict(e.metrics) for stage, e in entries.items()}}
 
 
-def build_release(pipeline, name: str, out_dir: Path) -> ReleaseResult:
-    """Write ``out_dir/name/`` and ``out_dir/manifests/name.json`` from ``pipeline``'s current entries."""
+def build_release(pipeline, name: str, out_dir: Path, manifest_dir: Path | None = None) -> ReleaseResult:
+    """Write ``out_dir/name/`` and ``manifest_dir/name.json`` (default ``out_dir/manifests``) from
+    ``pipeline``'s current entries. The CLI puts manifests in the repository's ``manifests/``."""
     from crossbfm.datasets.catalog import read_catalog
     from crossbfm.pipeline.config import params_to_toml
     from crossbfm.release.card import CONFIG_FILE, data_card
@@ -191,6 +192,6 @@ def build_release(pipeline, name: str, out_dir: Path) -> ReleaseResult:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    manifest_path = out_dir / "manifests" / f"{name}.json"
+    manifest_path = (manifest_dir if manifest_dir is not None else out_dir / "manifests") / f"{name}.json"
     write_manifest(manifest_path, manifest)
     return ReleaseResult(name, final, manifest_path, len(files), sum(f["bytes"] for f in files), tuple(clips), tuple(robots), frames)

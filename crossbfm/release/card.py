@@ -14,8 +14,8 @@ def _rebuild_command(stages: Mapping[str, Any], name: str) -> str:
     until = next(s for s in ("encoder", "label", "align") if s in stages)
     return "\n".join([
         f"pipeline run --until {until} --config {CONFIG_FILE} -w WORKSPACE",
-        f"pipeline release {name} --config {CONFIG_FILE} -w WORKSPACE --dir OUT",
-        f"pipeline verify OUT/manifests/{name}.json --dir OUT/{name}",
+        f"pipeline release {name} --config {CONFIG_FILE} -w WORKSPACE --dir OUT --manifests MANIFESTS",
+        f"pipeline verify MANIFESTS/{name}.json --dir OUT/{name}",
     ])
 
 
@@ -59,7 +59,7 @@ def data_card(
         "body_quat_w (wxyz), body_lin_vel_w, body_ang_vel_w, fps; bodies in MuJoCo order)"
         + (" plus `latent` (T, 256)." if summary["latents"] else "."),
         "- `robots/<robot>.toml`: the robot configs; `catalog.json`, `splits.json`, `metrics.json`, `pipeline.toml`.",
-        "- The manifest `manifests/" + name + ".json` (next to this folder) lists every file with its sha256.",
+        "- The manifest `manifests/" + name + ".json` (committed with the toolkit in `manifests/`, or beside this folder) lists every file with its sha256.",
         "",
         "## Splits (whole clips)",
         "",

@@ -12,11 +12,13 @@ from crossbfm.pipeline.cli_options import ConfigFile, Sets, Workspace, open_from
 from crossbfm.pipeline.store import DEFAULT_WORKSPACE
 
 DEFAULT_RELEASE_DIR = Path("releases")
+DEFAULT_MANIFEST_DIR = Path("manifests")
 
 
 def release(
     name: Annotated[str, typer.Argument(help="Release name (crossbfm-v1): the folder and manifests/NAME.json.")],
-    out_dir: Annotated[Path, typer.Option("--dir", help="Where the release folder and manifests/ go.")] = DEFAULT_RELEASE_DIR,
+    out_dir: Annotated[Path, typer.Option("--dir", help="Where the release folder NAME/ goes.")] = DEFAULT_RELEASE_DIR,
+    manifest_dir: Annotated[Path, typer.Option("--manifests", help="Where NAME.json goes (the committed manifests/).")] = DEFAULT_MANIFEST_DIR,
     workspace: Workspace = DEFAULT_WORKSPACE,
     config: ConfigFile = None,
     set_: Sets = None,
@@ -24,7 +26,7 @@ def release(
     """Build a versioned dataset (MCAP corpus, latents, BeyondMimic NPZ, configs, splits, metrics) from the store."""
     from crossbfm.release.build import build_release
 
-    result = build_release(open_from_options(workspace, config, set_), name, out_dir)
+    result = build_release(open_from_options(workspace, config, set_), name, out_dir, manifest_dir)
     typer.echo(
         f"release {result.name}: {len(result.clips)} clips x {len(result.robots)} robots ({', '.join(result.robots)}), "
         f"{result.frames} frames per robot, {result.files} files, {result.bytes:,} bytes\n"
@@ -33,8 +35,11 @@ def release(
 
 
 def default_release_dir(manifest: Path) -> Path:
-    """``OUT/manifests/NAME.json`` describes ``OUT/NAME``."""
-    return manifest.parent.parent / manifest.stem
+    """The folder a manifest describes when ``--dir`` is not given: ``releases/NAME`` beside the
+    ``manifests/`` folder holding ``NAME.json`` (the CLI defaults), else ``OUT/NAME`` for a manifest
+    at ``OUT/manifests/NAME.json`` (the library default)."""
+    beside = manifest.parent.parent / DEFAULT_RELEASE_DIR / manifest.stem
+    return beside if beside.is_dir() else manifest.parent.parent / manifest.stem
 
 
 def verify_release_command(manifest: Path, release_dir: Path | None = None) -> None:
