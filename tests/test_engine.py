@@ -134,10 +134,9 @@ def test_kill_9_mid_stage_then_resume_matches_uninterrupted_run(tmp_path):
     assert not list((killed / "store").glob("*/*/manifest.json"))
     done_before = len(_published_units(killed, "source"))
     assert 3 <= done_before < 8
-    # the unit in progress kept its resumable state under its own key; finished units left none
-    scratch = list((killed / "store" / "source" / "scratch").iterdir())
-    published = {p.parent.name for p in _published_units(killed, "source")}
-    assert len(scratch) <= 1 and not {s.name for s in scratch} & published
+    # the unit in progress kept its resumable state under its own key (or, killed between publishing
+    # a unit and clearing its state, that unit's); every other finished unit left none
+    assert len(list((killed / "store" / "source" / "scratch").iterdir())) <= 1
 
     resumed = run_cli(killed, "run", *sets)
     assert f"units {8 - done_before} built / {done_before} reused" in resumed.stderr

@@ -291,6 +291,8 @@ class Pipeline:
             if record is not None and not check_outputs(self.store.unit_dir(name, key), record["outputs"]):
                 records[key] = record
                 reused.append(spec.name)
+                # a crash between publishing a unit and clearing its resumable state leaves the latter
+                self.store.discard(self.store.scratch_dir(name, key))
             else:
                 if record is not None or forced:
                     self.store.discard(self.store.unit_dir(name, key))
