@@ -80,21 +80,19 @@ class Pipeline:
         self.config_file = Path(config_file) if config_file is not None else None
         self.params: dict[str, Params] = resolve_params(self.graph, self.config_file, overrides)
         self._components: dict[str, dict[str, Any]] = {}
+        self._unit_base_keys: dict[str, str] = {}
 
     # ---------------------------------------------------------------- keys
-    def _stage_base(self, name: str) -> dict[str, Any]:
-        stage_cls = self.graph[name]
-        return {
-            "stage": name,
-            "code": code_fingerprint(stage_cls.__module__),
-            "params": self.params[name].to_json(),
-            "libraries": library_versions(stage_cls.libraries),
-        }
-
     def components(self, name: str) -> dict[str, Any]:
         """Everything the stage key is made of (memoised per pipeline object)."""
         if name not in self._components:
-            base = self._stage_base(name)
+            stage_cls = self.graph[name]
+            base = {
+                "stage": name,
+                "code": code_fingerprint(stage_cls.__module__),
+                "params": self.params[name].to_json(),
+                "libraries": library_versions(stage_cls.libraries),
+            }
             base["inputs"] = {dep: self.key(dep) for dep in self.graph[name].inputs}
             base["fingerprint"] = dict(self.graph[name]().fingerprint(self.params[name]))
             self._components[name] = base
@@ -103,6 +101,17 @@ class Pipeline:
     def key(self, name: str) -> str:
         return content_key(self.components(name))
 
+    def _unit_base_key(self, name: str) -> str:
+        """The stage components every unit key shares: no input keys, no unit-scoped parameters
+        (memoised: reading library versions costs milliseconds, and a stage has hundreds of units)."""
+        if name not in self._unit_base_keys:
+            components = self.components(name)
+            scoped = set(self.graph[name].unit_scoped_params)
+            base = {k: components[k] for k in ("stage", "code", "libraries")}
+            base["params"] = {k: v for k, v in components["params"].items() if k not in scoped}
+            self._unit_base_keys[name] = content_key(base)
+        return self._unit_base_keys[name]
+
     def unit_key(self, name: str, spec: UnitSpec, inputs: Mapping[str, StageEntry], shared_key: str | None) -> str:
         reads = {}
         for dep, units in sorted(spec.reads.items()):
@@ -110,11 +119,8 @@ class Pipeline:
                 raise ConfigError(f"stage {name!r} unit {spec.name!r} reads undeclared input {dep!r}")
             entry = inputs[dep]
             reads[dep] = entry.key if units is None else {u: entry.unit_key(u) for u in units}
-        base = self._stage_base(name)
-        scoped = set(self.graph[name].unit_scoped_params)
-        base["params"] = {k: v for k, v in base["params"].items() if k not in scoped}
         payload = {
-            "base": content_key(base),
+            "base": self._unit_base_key(name),
             "unit": spec.name,
             "fingerprint": dict(spec.fingerprint),
             "reads": reads,
