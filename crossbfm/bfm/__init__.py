@@ -10,23 +10,16 @@
 Torch loads only when a model is built or evaluated.
 """
 
-from crossbfm.bfm.base import SourceBFM
-from crossbfm.bfm.g1_obs import OBS_BLOCKS, OBS_DIM, G1ObservationBuilder, G1ObservationConfig, resample_motion
-from crossbfm.bfm.labels_io import read_latent_labels
-from crossbfm.bfm.prompting import goal_latent, reward_latent, tracking_latents
-from crossbfm.bfm.sources import SOURCE_NAMES, load_source
+import lazy_loader
 
-__all__ = [
-    "OBS_BLOCKS",
-    "OBS_DIM",
-    "SOURCE_NAMES",
-    "G1ObservationBuilder",
-    "G1ObservationConfig",
-    "SourceBFM",
-    "goal_latent",
-    "load_source",
-    "read_latent_labels",
-    "resample_motion",
-    "reward_latent",
-    "tracking_latents",
-]
+# Loaded on first use: the label stage's module (imported to plan any run) reads only configs.
+__getattr__, __dir__, __all__ = lazy_loader.attach(
+    __name__,
+    submod_attrs={
+        "base": ["SourceBFM"],
+        "g1_obs": ["OBS_BLOCKS", "OBS_DIM", "G1ObservationBuilder", "G1ObservationConfig", "resample_motion"],
+        "labels_io": ["read_latent_labels"],
+        "prompting": ["goal_latent", "reward_latent", "tracking_latents"],
+        "sources": ["SOURCE_NAMES", "load_source"],
+    },
+)

@@ -26,25 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from crossbfm.bfm.configs import FBTrainingConfig
 from crossbfm.bfm.g1_obs import OBS_DIM, G1ObservationBuilder, resample_motion
 from crossbfm.errors import InputError
-
-
-@dataclass(frozen=True, kw_only=True)
-class FBTrainingConfig:
-    z_dim: int = 256
-    backward_hidden_dim: int = 256
-    forward_hidden_dim: int = 512
-    forward_hidden_layers: int = 2
-    steps: int = 2000
-    batch_size: int = 256
-    learning_rate: float = 3e-4
-    discount: float = 0.98  # per 50 Hz step: a ~1 s horizon
-    target_tau: float = 0.01  # Polyak rate of the target networks
-    orthonormality_coef: float = 1.0
-    normalizer_min_var: float = 1e-4  # floor on fitted variances (features constant in the corpus)
-    seed: int = 0
-    threads: int = 1
 
 
 @dataclass(frozen=True)

@@ -26,10 +26,10 @@ as *world*-frame (tests/test_bfm_obs.py shows both). The default is therefore ``
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 
+from crossbfm.bfm.configs import G1_JOINT_NAMES, G1ObservationConfig
 from crossbfm.errors import InputError
 from crossbfm.robots.kinematics import body_trajectories_w
 from crossbfm.rotations import (
@@ -42,21 +42,6 @@ from crossbfm.rotations import (
     quat_slerp,
     quat_to_tangent_normal,
 )
-
-G1_JOINT_NAMES: tuple[str, ...] = (
-    tuple(
-        f"{side}_{j}_joint"
-        for side in ("left", "right")
-        for j in ("hip_pitch", "hip_roll", "hip_yaw", "knee", "ankle_pitch", "ankle_roll")
-    )
-    + ("waist_yaw_joint", "waist_roll_joint", "waist_pitch_joint")
-    + tuple(
-        f"{side}_{j}_joint"
-        for side in ("left", "right")
-        for j in ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow", "wrist_roll", "wrist_pitch", "wrist_yaw")
-    )
-)
-"""The 29 actuated G1 joints in BFM-Zero / MuJoCo qpos order."""
 
 G1_BODY_NAMES: tuple[str, ...] = ("pelvis",) + tuple(
     "torso_link" if name == "waist_pitch_joint" else name.replace("_joint", "_link") for name in G1_JOINT_NAMES
@@ -83,22 +68,6 @@ OBS_BLOCKS: dict[str, slice] = {
 """Term layout of the 527-d observation (state terms first, then privileged terms)."""
 
 VELOCITY_BLOCKS: tuple[str, ...] = ("dof_vel", "root_ang_vel", "body_lin_vel_heading", "body_ang_vel_heading")
-
-
-def _default_dof_pos_rad() -> tuple[float, ...]:
-    by_stem = {"hip_pitch": -0.1, "knee": 0.3, "ankle_pitch": -0.2}
-    return tuple(next((v for stem, v in by_stem.items() if stem in name), 0.0) for name in G1_JOINT_NAMES)
-
-
-@dataclass(frozen=True, kw_only=True)
-class G1ObservationConfig:
-    """How the G1 observation is built (defaults = BFM-Zero's)."""
-
-    root_angular_velocity_frame: Literal["world", "body"] = "world"
-    default_dof_pos_rad: tuple[float, ...] = _default_dof_pos_rad()
-    head_parent_body: str = "torso_link"
-    head_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.35)
-    rate_hz: float = 50.0  # BFM-Zero's control rate (200 Hz simulation, decimation 4)
 
 
 @dataclass(frozen=True)

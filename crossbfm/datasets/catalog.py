@@ -16,8 +16,6 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from crossbfm.errors import ConfigError, InputError
 
 SPLITS = ("train", "validation")
@@ -54,6 +52,8 @@ def parse_quota(quota: str) -> dict[str, int]:
 
 def split_clips(clips: Iterable[str], quota: str, seed: int) -> dict[str, str]:
     """``{clip: "train" | "validation"}`` for every clip, by the quota, deterministic in ``seed``."""
+    import numpy as np  # here, not at the top: planning a run imports this module
+
     counts = parse_quota(quota)
     by_behaviour: dict[str, list[str]] = {}
     for clip in sorted(set(clips)):

@@ -28,8 +28,6 @@ from crossbfm.errors import InputError
 from crossbfm.pipeline.stage import StageEntry
 
 MOTION_TOPIC = "/human/motion"
-HUMAN_MOTION_FILE = "human.mcap"
-"""File name of every ingest unit's clip."""
 HUMAN_FRAME = MessageType(
     "crossbfm.human.HumanFrame",
     (
@@ -113,4 +111,6 @@ def read_ingested_clip(
     metrics = ingest_entry.unit(clip)["metrics"]
     if metrics.get("skipped"):
         raise InputError(f"clip {clip!r} was skipped by ingest (on_error='skip'): {metrics.get('error')}")
-    return read_human_motion(ingest_entry.unit_dir(clip) / HUMAN_MOTION_FILE, start_s, end_s)
+    from crossbfm.stages.ingest import MOTION_FILE
+
+    return read_human_motion(ingest_entry.unit_dir(clip) / MOTION_FILE, start_s, end_s)

@@ -23,7 +23,15 @@ from typing import Any
 from crossbfm.errors import ConfigError, StageFailedError, StageNotImplementedError
 from crossbfm.pipeline.config import CONFIG_FILE_NAME, resolve_params
 from crossbfm.pipeline.executor import UnitTask, make_executor, stage_path
-from crossbfm.pipeline.fingerprint import AstCache, code_fingerprint, code_modules, content_key, library_versions
+from crossbfm.pipeline.fingerprint import (
+    AstCache,
+    FileDigestCache,
+    code_fingerprint,
+    code_modules,
+    content_key,
+    library_versions,
+    use_file_digests,
+)
 from crossbfm.pipeline.records import DamagedRecordError
 from crossbfm.pipeline.registry import StageGraph, default_graph
 from crossbfm.pipeline.reporting import Reporter, SilentReporter
@@ -31,6 +39,7 @@ from crossbfm.pipeline.stage import Params, StageContext, StageEntry, UnitRecord
 from crossbfm.pipeline.store import (
     CODE_CACHE_NAME,
     DEFAULT_WORKSPACE,
+    FILE_CACHE_NAME,
     MANIFEST_NAME,
     Store,
     check_outputs,
@@ -85,6 +94,7 @@ class Pipeline:
         self.params: dict[str, Params] = resolve_params(self.graph, self.config_file, overrides)
         self._components: dict[str, dict[str, Any]] = {}
         self._ast_cache = AstCache(self.workspace / CODE_CACHE_NAME)
+        self._file_cache = FileDigestCache(self.workspace / FILE_CACHE_NAME)
         self._unit_base_keys: dict[str, str] = {}
 
     # ---------------------------------------------------------------- keys
@@ -99,9 +109,11 @@ class Pipeline:
                 "libraries": library_versions(stage_cls.libraries),
             }
             base["inputs"] = {dep: self.key(dep) for dep in self.graph[name].inputs}
+            use_file_digests(self._file_cache)
             base["fingerprint"] = dict(self.graph[name]().fingerprint(self.params[name]))
             self._components[name] = base
             self._ast_cache.save()
+            self._file_cache.save()
         return self._components[name]
 
     def key(self, name: str) -> str:

@@ -17,10 +17,11 @@ import hashlib
 import importlib.util
 import json
 import os
+import re
 import sys
 import uuid
+from collections.abc import Callable, Iterable, Mapping
 from functools import cache
-from importlib import metadata
 from pathlib import Path
 
 from crossbfm.errors import FingerprintError
@@ -57,9 +58,39 @@ def library_versions(names: tuple[str, ...]) -> dict[str, str]:
     return {name: _library_version(name) for name in sorted(set(names))}
 
 
+def _normalise(name: str) -> str:
+    """A distribution name as in PEP 503 (``Mujoco_Warp`` and ``mujoco-warp`` are one name)."""
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+@cache
+def _installed_versions() -> dict[str, str]:
+    """``{normalised name: version}`` of the wheels installed on ``sys.path``, from the names of
+    their ``*.dist-info`` folders (one directory listing per path entry, where
+    ``importlib.metadata.version`` parses each distribution's METADATA file). The first entry on
+    the path wins, as for imports."""
+    versions: dict[str, str] = {}
+    for entry in sys.path:
+        try:
+            names = os.listdir(entry or ".")
+        except OSError:
+            continue
+        for folder in names:
+            if folder.endswith(".dist-info") and "-" in folder:
+                name, _, version = folder[: -len(".dist-info")].rpartition("-")
+                versions.setdefault(_normalise(name), version)
+    return versions
+
+
 @cache
 def _library_version(name: str) -> str:
-    """A distribution's version (memoised: each look-up scans the environment, and stages share libraries)."""
+    """A distribution's version (memoised: stages share libraries); metadata is parsed only for
+    a distribution not installed as a wheel (an egg or an editable install of another kind)."""
+    version = _installed_versions().get(_normalise(name))
+    if version is not None:
+        return version
+    from importlib import metadata  # here: importing it costs more than the look-ups above
+
     try:
         return metadata.version(name)
     except metadata.PackageNotFoundError:
@@ -93,18 +124,16 @@ def _module_source(module: str) -> tuple[Path, str] | None:
     return None
 
 
-class AstCache:
-    """``(roots, module, source sha256) -> [AST digest, imported modules]``, kept in a JSON file.
-
-    Only a speed-up: a missing, damaged or other-Python file is an empty cache, and a write that
-    fails (a read-only workspace) is skipped.
-    """
+class _JsonCache:
+    """Entries kept in a JSON file across processes; only a speed-up: a missing, damaged or
+    other-Python file is an empty cache, entries of the wrong shape are recomputed, and a write
+    that fails (a read-only workspace) is skipped."""
 
     _MAX_ENTRIES = 4096
 
     def __init__(self, path: Path | None = None):
         self.path = path
-        self._entries: dict[str, list] = {}
+        self._entries: dict[str, object] = {}
         self._used: set[str] = set()
         self._dirty = False
         if path is not None:
@@ -115,19 +144,19 @@ class AstCache:
             except (OSError, ValueError, AttributeError):
                 pass
 
-    def facts(self, key: str, compute) -> tuple[str, list[str]]:
-        entry = self._entries.get(key)
-        if not _valid_facts(entry):
-            entry = list(compute())
-            self._entries[key] = entry
-            self._dirty = True
+    def _get(self, key: str) -> object:
         self._used.add(key)
-        return entry[0], list(entry[1])
+        return self._entries.get(key)
+
+    def _put(self, key: str, entry: object) -> None:
+        self._entries[key] = entry
+        self._used.add(key)
+        self._dirty = True
 
     def save(self) -> None:
         if not self._dirty or self.path is None or not self.path.parent.is_dir():
             return
-        if len(self._entries) > self._MAX_ENTRIES:  # drop entries of code this process did not see
+        if len(self._entries) > self._MAX_ENTRIES:  # drop entries this process did not use
             self._entries = {k: v for k, v in self._entries.items() if k in self._used}
         tmp = self.path.with_name(f".{self.path.name}.{uuid.uuid4().hex}.tmp")
         try:
@@ -136,6 +165,72 @@ class AstCache:
             self._dirty = False
         except OSError:
             tmp.unlink(missing_ok=True)
+
+
+class AstCache(_JsonCache):
+    """``(roots, module, source sha256) -> [AST digest, imported modules]``: the source decides both
+    exactly, for one Python version."""
+
+    def facts(self, key: str, compute) -> tuple[str, list[str]]:
+        entry = self._get(key)
+        if not _valid_facts(entry):
+            entry = list(compute())
+            self._put(key, entry)
+        return entry[0], list(entry[1])
+
+
+def stat_signature(st: os.stat_result) -> list[int]:
+    """What stat caches compare: a write changes the ctime even when the mtime is put back, and a
+    replaced file has a new inode."""
+    return [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
+
+
+class FileDigestCache(_JsonCache):
+    """``key -> (digest, {file: stat signature})`` for digests computed from a set of files (a robot
+    model and the meshes it references): reused while every file's size, mtime, ctime and inode are
+    unchanged, so a cached run does not re-read megabytes of meshes."""
+
+    def digest(self, key: str, compute: Callable[[], tuple[str, Iterable[Path]]]) -> str:
+        entry = self._get(key)
+        if _valid_digest_entry(entry) and _signatures_match(entry[1]):
+            return entry[0]
+        digest, files = compute()
+        try:
+            self._put(key, [digest, {str(f): stat_signature(os.stat(f)) for f in files}])
+        except OSError:  # a file vanished while hashing: do not cache
+            pass
+        return digest
+
+
+def _valid_digest_entry(entry: object) -> bool:
+    return (
+        isinstance(entry, list)
+        and len(entry) == 2
+        and isinstance(entry[0], str)
+        and isinstance(entry[1], dict)
+        and all(isinstance(v, list) for v in entry[1].values())
+    )
+
+
+def _signatures_match(signatures: Mapping[str, list]) -> bool:
+    try:
+        return bool(signatures) and all(stat_signature(os.stat(f)) == sig for f, sig in signatures.items())
+    except OSError:
+        return False
+
+
+_FILE_DIGESTS = FileDigestCache()
+
+
+def file_digests() -> FileDigestCache:
+    """The file-digest cache of the workspace being planned (a process-local one outside a pipeline)."""
+    return _FILE_DIGESTS
+
+
+def use_file_digests(cache: FileDigestCache) -> None:
+    """Make ``cache`` (a workspace's) the one :func:`file_digests` returns."""
+    global _FILE_DIGESTS
+    _FILE_DIGESTS = cache
 
 
 _NO_CACHE = AstCache()

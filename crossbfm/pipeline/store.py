@@ -13,6 +13,7 @@ Layout (``<workspace>`` defaults to ``./.crossbfm``)::
     <workspace>/store/tmp/                  work in progress; never read, cleared by the next run
     <workspace>/last_run.json               the resolved configuration of the last `run` (`--last`)
     <workspace>/code_cache.json             AST digests of source files (speeds up code fingerprints)
+    <workspace>/file_cache.json             digests of robot models and their meshes by stat (speeds up keys)
 
 A folder is published by writing everything into ``store/tmp/…``, fsyncing the files and the
 record (``unit.json`` / ``manifest.json``, written last), then renaming the folder into place.
@@ -46,7 +47,7 @@ from pathlib import Path
 from typing import Any
 
 from crossbfm.errors import LockHeldError
-from crossbfm.pipeline.fingerprint import sha256_file
+from crossbfm.pipeline.fingerprint import sha256_file, stat_signature
 from crossbfm.pipeline.records import check_latest, check_manifest, check_unit, read_record
 from crossbfm.pipeline.stage import StageEntry
 
@@ -56,6 +57,7 @@ UNIT_RECORD_NAME = "unit.json"
 STAT_CACHE_NAME = ".stat.json"
 LAST_RUN_NAME = "last_run.json"
 CODE_CACHE_NAME = "code_cache.json"
+FILE_CACHE_NAME = "file_cache.json"
 STAGED = "staged"
 _OLD_SUFFIX = ".old"
 _RECORD_NAMES = frozenset({MANIFEST_NAME, UNIT_RECORD_NAME, STAT_CACHE_NAME})
@@ -93,14 +95,8 @@ def hash_outputs(folder: Path) -> list[dict[str, Any]]:
     return outputs
 
 
-def _stat_key(st: os.stat_result) -> list[int]:
-    """What the stat cache compares: a write changes the ctime even when the mtime is put back,
-    and a replaced file has a new inode."""
-    return [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
-
-
 def _stat_snapshot(folder: Path, outputs: list[Mapping[str, Any]]) -> dict[str, list[int]]:
-    return {out["path"]: _stat_key((folder / out["path"]).stat()) for out in outputs}
+    return {out["path"]: stat_signature((folder / out["path"]).stat()) for out in outputs}
 
 
 def check_outputs(folder: Path, outputs: list[Mapping[str, Any]], rehash: bool = False) -> list[str]:
@@ -125,7 +121,7 @@ def check_outputs(folder: Path, outputs: list[Mapping[str, Any]], rehash: bool =
         except (FileNotFoundError, NotADirectoryError):
             bad.append(out["path"])
             continue
-        stat_key = _stat_key(st)
+        stat_key = stat_signature(st)
         if cache.get(out["path"]) == stat_key:
             continue
         if not path.is_file() or st.st_size != out["bytes"] or sha256_file(path) != out["sha256"]:

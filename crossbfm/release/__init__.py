@@ -12,9 +12,13 @@ CLI: ``pipeline release NAME [--dir releases] [--manifests manifests] [--npz-rat
 ``pipeline verify manifests/NAME.json --dir releases/NAME``.
 """
 
-from __future__ import annotations
+import lazy_loader
 
-from crossbfm.release.build import ReleaseParams, ReleaseResult, build_release
-from crossbfm.release.manifest import release_problems, verify_release
-
-__all__ = ["ReleaseParams", "ReleaseResult", "build_release", "release_problems", "verify_release"]
+# Loaded on first use: the CLI imports this package to register its commands.
+__getattr__, __dir__, __all__ = lazy_loader.attach(
+    __name__,
+    submod_attrs={
+        "build": ["ReleaseParams", "ReleaseResult", "build_release"],
+        "manifest": ["release_problems", "verify_release"],
+    },
+)

@@ -8,7 +8,6 @@ from typing import Annotated
 
 import typer
 
-from crossbfm.datasets.reference_motion import DEFAULT_RATE_HZ
 from crossbfm.pipeline.cli_options import ConfigFile, Sets, Workspace, open_from_options
 from crossbfm.pipeline.store import DEFAULT_WORKSPACE
 
@@ -23,9 +22,12 @@ def release(
         Path, typer.Option("--manifests", help="Where NAME.json goes (the committed manifests/).")
     ] = DEFAULT_MANIFEST_DIR,
     npz_rate_hz: Annotated[
-        float,
-        typer.Option("--npz-rate-hz", help="Rate [Hz] of the NPZ motions: the consumer's control rate (mjlab: 50)."),
-    ] = DEFAULT_RATE_HZ,
+        float | None,
+        typer.Option(
+            "--npz-rate-hz",
+            help="Rate [Hz] of the NPZ motions: the consumer's control rate [default: the reference-motion rate, mjlab's 50].",
+        ),
+    ] = None,
     workspace: Workspace = DEFAULT_WORKSPACE,
     config: ConfigFile = None,
     set_: Sets = None,
@@ -33,7 +35,7 @@ def release(
     """Build a versioned dataset (MCAP corpus, latents, BeyondMimic NPZ, configs, splits, metrics) from the store."""
     from crossbfm.release.build import ReleaseParams, build_release
 
-    params = ReleaseParams(npz_rate_hz=npz_rate_hz)
+    params = ReleaseParams() if npz_rate_hz is None else ReleaseParams(npz_rate_hz=npz_rate_hz)
     result = build_release(open_from_options(workspace, config, set_), name, out_dir, manifest_dir, params)
     typer.echo(
         f"release {result.name}: {len(result.clips)} clips x {len(result.robots)} robots ({', '.join(result.robots)}), "

@@ -10,8 +10,13 @@ Public API::
 Heavy libraries (mujoco, mink, placo) load when a backend is built, not on import.
 """
 
-from crossbfm.retarget.base import IKSettings
-from crossbfm.retarget.ground import GroundSettings
-from crossbfm.retarget.retargeter import BACKENDS, RetargetResult, retarget_clip
+import lazy_loader
 
-__all__ = ["BACKENDS", "GroundSettings", "IKSettings", "RetargetResult", "retarget_clip"]
+__getattr__, __dir__, __all__ = lazy_loader.attach(
+    __name__,
+    submod_attrs={
+        "base": ["IKSettings"],
+        "ground": ["GroundSettings"],
+        "retargeter": ["BACKENDS", "RetargetResult", "retarget_clip"],
+    },
+)

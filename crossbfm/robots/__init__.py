@@ -9,20 +9,17 @@ Public API::
     robot = compile_robot(config)      # RobotModel: validated indices, limits, standing pose
 """
 
-from crossbfm.robots.config import (
-    HUMAN_FRAMES,
-    HUMAN_JOINTS,
-    BodyPoint,
-    IKPair,
-    JointSlot,
-    RobotConfig,
-    available_robots,
-    load_robot,
-)
-from crossbfm.robots.model import RobotModel, compile_robot
-from crossbfm.robots.slots import JOINT_SLOTS, KEY_BODIES
+import lazy_loader
 
-__all__ = [
-    "HUMAN_FRAMES", "HUMAN_JOINTS", "JOINT_SLOTS", "KEY_BODIES", "BodyPoint", "IKPair", "JointSlot",
-    "RobotConfig", "RobotModel", "available_robots", "compile_robot", "load_robot",
-]
+# Loaded on first use: planning a run reads configs (robots.config) without numpy or mujoco.
+__getattr__, __dir__, __all__ = lazy_loader.attach(
+    __name__,
+    submod_attrs={
+        "config": [
+            "HUMAN_FRAMES", "HUMAN_JOINTS", "BodyPoint", "IKPair", "JointSlot", "RobotConfig",
+            "available_robots", "load_robot",
+        ],
+        "model": ["RobotModel", "compile_robot"],
+        "slots": ["JOINT_SLOTS", "KEY_BODIES"],
+    },
+)

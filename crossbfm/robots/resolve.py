@@ -20,6 +20,7 @@ import re
 from pathlib import Path
 
 from crossbfm.errors import InputError
+from crossbfm.pipeline.fingerprint import file_digests
 from crossbfm.robots.config import RobotConfig
 
 ROBOT_PATH_ENV = "CROSSBFM_ROBOT_PATH"
@@ -90,7 +91,14 @@ _DIR_ATTR = re.compile(rb"""\b(meshdir|texturedir|assetdir)=["']([^"']+)["']""")
 
 
 def model_files_sha256(mjcf_path: Path) -> str:
-    """One hash over the MJCF file and every file it references (includes, meshes, textures)."""
+    """One hash over the MJCF file and every file it references (includes, meshes, textures);
+    reused from the workspace's file-digest cache while none of those files changed."""
+    path = Path(mjcf_path).resolve()
+    return file_digests().digest(f"robot model {path}", lambda: _hash_model_files(path))
+
+
+def _hash_model_files(mjcf_path: Path) -> tuple[str, set[Path]]:
+    """``(digest, files read)`` of :func:`model_files_sha256`."""
     digest = hashlib.sha256()
     pending, seen = [Path(mjcf_path).resolve()], set()
     while pending:
@@ -113,4 +121,4 @@ def model_files_sha256(mjcf_path: Path) -> str:
                 if candidate.is_file():
                     pending.append(candidate)
                     break
-    return digest.hexdigest()
+    return digest.hexdigest(), seen

@@ -130,10 +130,11 @@ def _align_unit(ctx: StageContext, unit: UnitSpec, out_dir: Path) -> Mapping:
     from crossbfm.datasets.robot_motion import MOTION_TOPIC as ROBOT_TOPIC
     from crossbfm.datasets.robot_motion import read_robot_motion
     from crossbfm.robots import load_robot
+    from crossbfm.stages.ingest import MOTION_FILE as HUMAN_FILE
 
     clip, robot = unit.labels["clip"], unit.labels["robot"]
     motion_path = ctx.input("retarget").unit_dir(unit.name) / "motion.mcap"
-    human_times = _log_times(ctx.input("ingest").unit_dir(clip) / "human.mcap", HUMAN_TOPIC)
+    human_times = _log_times(ctx.input("ingest").unit_dir(clip) / HUMAN_FILE, HUMAN_TOPIC)
     _check_timeline(human_times, _log_times(motion_path, ROBOT_TOPIC), clip, robot, motion_path)
     motion = read_robot_motion(motion_path)
 

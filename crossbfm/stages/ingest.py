@@ -33,12 +33,12 @@ from pathlib import Path
 from typing import Literal
 
 from crossbfm.datasets.catalog import ClipInfo, parse_clip_name, parse_quota, split_clips
-from crossbfm.datasets.human_mcap import HUMAN_MOTION_FILE
 from crossbfm.errors import ConfigError, CrossBFMError, InputError
 from crossbfm.pipeline.stage import JSONValue, Params, Stage, StageContext, UnitRecord, UnitSpec
 
 CORPUS_UNIT = "synthetic_corpus"
-MOTION_FILE = HUMAN_MOTION_FILE  # each clip unit's file
+MOTION_FILE = "human.mcap"
+"""File name of every clip unit's human motion (:mod:`crossbfm.datasets.human_mcap`)."""
 SKIPPED_FILE = "skipped.json"
 CATALOG_FILE = "catalog.json"
 

@@ -22,9 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from crossbfm.bfm.fb_offline import FBTrainingConfig
+from crossbfm.bfm.configs import FBTrainingConfig, G1ObservationConfig
 from crossbfm.bfm.g1_model import SOURCE_ROBOT
-from crossbfm.bfm.g1_obs import G1ObservationConfig
 from crossbfm.pipeline.stage import Params, Stage, StageContext, UnitRecord, UnitSpec, unit_name
 
 SOURCE_UNIT = "source"

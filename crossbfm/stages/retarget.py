@@ -23,10 +23,10 @@ from typing import Literal
 
 from crossbfm.errors import ConfigError, InputError
 from crossbfm.pipeline.stage import JSONValue, Params, Stage, StageContext, UnitRecord, UnitSpec, unit_name
+from crossbfm.stages.ingest import MOTION_FILE as HUMAN_FILE
 
 MOTION_FILE = "motion.mcap"
 SUMMARY_FILE = "summary.json"
-HUMAN_FILE = "human.mcap"
 CATALOG_FILE = "catalog.json"
 _MAX_KEYS = ("key_body_error_max_m", "joint_limit_violations", "joint_limit_max_overshoot_rad", "ik_iterations_max")
 

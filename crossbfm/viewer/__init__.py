@@ -14,9 +14,17 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+import lazy_loader
 
 from crossbfm.paths import console_script
-from crossbfm.viewer.data import RobotTrack, ViewClip, load_view_clip
+
+if TYPE_CHECKING:
+    from crossbfm.viewer.data import ViewClip
+
+# the data loaders (numpy, MCAP) load on first use: the CLI imports this package to register `view`
+__getattr__ = lazy_loader.attach(__name__, submod_attrs={"data": ["RobotTrack", "ViewClip", "load_view_clip"]})[0]
 
 APPLICATION_ID = "crossbfm_view"
 
