@@ -59,7 +59,7 @@ def synthetic_view(frames: int, robots: tuple[str, ...]) -> ViewClip:
         slots[:, model.joint_slot[mapped]] = qpos[:, model.joint_qpos_adr[mapped]] * model.joint_slot_sign[mapped]
         present = np.zeros(len(JOINT_SLOTS), bool)
         present[model.joint_slot[mapped]] = True
-        tracks[robot] = RobotTrack(robot, qpos, slots, present, np.cos(t))
+        tracks[robot] = RobotTrack(robot, model.config, qpos, slots, present, np.cos(t))
     return ViewClip(human.clip, human, tracks)
 
 

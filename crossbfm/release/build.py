@@ -140,9 +140,9 @@ def _export_motions(
     from crossbfm.stages.align import CANONICAL_FILE
     from crossbfm.stages.ingest import MOTION_FILE as HUMAN_FILE
     from crossbfm.stages.label import LABELS_FILE
-    from crossbfm.stages.retarget import MOTION_FILE
+    from crossbfm.stages.retarget import MOTION_FILE, recorded_robot
 
-    models = {robot: compile_robot(robot) for robot in robots}
+    models = {robot: compile_robot(recorded_robot(entries["retarget"], robot)) for robot in robots}
     frames = npz_frames = 0
     for clip in track(clips, description="release: clips", transient=True):
         _copy(entries["ingest"].unit_dir(clip) / HUMAN_FILE, folder / "corpus" / clip / HUMAN_FILE)
@@ -186,8 +186,8 @@ def build_release(
     from crossbfm.datasets.catalog import read_catalog
     from crossbfm.pipeline.config import params_to_toml
     from crossbfm.release.card import CONFIG_FILE, data_card
-    from crossbfm.robots import load_robot
     from crossbfm.stages.ingest import CATALOG_FILE
+    from crossbfm.stages.retarget import recorded_robot
 
     if not _NAME.match(name):
         raise ConfigError(f"release name {name!r} must be letters, digits, '.', '_' or '-' (e.g. crossbfm-v1)")
@@ -205,7 +205,7 @@ def build_release(
         _write_json(tmp / "splits.json", splits)
         metrics = _metrics(entries, clips, robots)
         _write_json(tmp / "metrics.json", metrics)
-        configs = {robot: load_robot(robot) for robot in robots}
+        configs = {robot: recorded_robot(entries["retarget"], robot) for robot in robots}
         for robot, config in configs.items():
             _copy(config.source, tmp / "robots" / f"{robot}.toml")
         (tmp / CONFIG_FILE).write_text(params_to_toml({stage: pipeline.params[stage] for stage in entries}))

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import difflib
 import hashlib
+import os
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +35,8 @@ HUMAN_FRAMES: tuple[str, ...] = ("Hips", "Spine2", "LeftFoot", "RightFoot")
 them may carry an orientation weight (see :mod:`crossbfm.retarget.targets`)."""
 
 CONFIG_DIR = Path(__file__).parent / "configs"
+ROBOT_CONFIGS_ENV = "CROSSBFM_ROBOT_CONFIGS"
+"""Extra robot-config folders (``os.pathsep``-separated), searched after :data:`CONFIG_DIR`."""
 
 
 @dataclass(frozen=True)
@@ -84,6 +88,9 @@ class RobotConfig:
         max_joint_speed_rad_s: Velocity limit of every joint in the IK.
         actuators: The ``[actuators]`` table (motor groups, PD design targets), or ``None``
             where the config has none (then the robot cannot become a tracker entity).
+        approximate_slots: ``(slot, reason)`` pairs from ``[approximate_slots]``: slots whose
+            joints cannot follow G1's conventions (an elbow about another axis), which
+            ``pipeline robots check`` reports as approximate instead of failing.
         source: The TOML file read.
         sha256: Hash of the TOML file's bytes (enters content keys).
     """
@@ -102,6 +109,7 @@ class RobotConfig:
     actuators: ActuatorSpec | None
     source: Path
     sha256: str
+    approximate_slots: tuple[tuple[str, str], ...] = ()
 
     @property
     def mjcf_path(self) -> Path:
@@ -125,19 +133,45 @@ class RobotConfig:
 
         return {"config_sha256": self.sha256, "model_sha256": model_files_sha256(self.mjcf_path)}
 
+    def record(self) -> dict[str, str]:
+        """Where this config came from, for a stage to record: name, absolute source path, sha256
+        (:func:`load_recorded_robot` reads it back)."""
+        return {"name": self.name, "source": str(self.source.resolve()), "sha256": self.sha256}
+
+
+def config_dirs() -> tuple[Path, ...]:
+    """Folders searched for robot configs by name: the shipped ``configs/``, then each folder of
+    ``$CROSSBFM_ROBOT_CONFIGS`` in order."""
+    extra = (Path(folder) for folder in os.environ.get(ROBOT_CONFIGS_ENV, "").split(os.pathsep) if folder)
+    return (CONFIG_DIR, *extra)
+
+
+def robot_config_files() -> dict[str, Path]:
+    """``{name: .toml file}`` of every config found by name, sorted by name; where two folders hold
+    the same name, the earlier folder of :func:`config_dirs` wins (a shipped name is never shadowed)."""
+    found: dict[str, Path] = {}
+    for folder in config_dirs():
+        for path in sorted(folder.glob("*.toml")):
+            found.setdefault(path.stem, path)
+    return dict(sorted(found.items()))
+
 
 def available_robots() -> tuple[str, ...]:
-    """Names of the shipped robot configs, sorted."""
+    """Names of the shipped robot configs (the ``configs/`` folder), sorted."""
     return tuple(sorted(p.stem for p in CONFIG_DIR.glob("*.toml")))
 
 
 def load_robot(name_or_path: str | Path) -> RobotConfig:
-    """A shipped robot by name (``"g1"``) or any robot config by its ``.toml`` path."""
+    """A robot by name (shipped, or on ``$CROSSBFM_ROBOT_CONFIGS``) or any robot config by its ``.toml`` path."""
     path = Path(name_or_path)
     if path.suffix != ".toml":
-        path = CONFIG_DIR / f"{name_or_path}.toml"
-        if not path.is_file():
-            raise ConfigError(f"unknown robot {name_or_path!r}; available: {list(available_robots())}")
+        files = robot_config_files()
+        if str(name_or_path) not in files:
+            raise ConfigError(
+                f"unknown robot {name_or_path!r}; available: {list(files)} (shipped, and on ${ROBOT_CONFIGS_ENV}); "
+                f"or give a robot config's .toml path"
+            )
+        path = files[str(name_or_path)]
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
@@ -149,6 +183,27 @@ def load_robot(name_or_path: str | Path) -> RobotConfig:
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"robot config {path}: not valid TOML: {exc}") from exc
     return _parse(data, path, hashlib.sha256(raw).hexdigest())
+
+
+def load_recorded_robot(record: Mapping[str, str], where: str) -> RobotConfig:
+    """The config a stage recorded with :meth:`RobotConfig.record`, read again from its source.
+
+    Raises :class:`ConfigError` when the file is gone or its bytes changed since (``where`` names
+    the record: a stage entry, a store), so a downstream command never mixes two versions.
+    """
+    source = Path(record["source"])
+    if not source.is_file():
+        raise ConfigError(
+            f"{where}: robot {record['name']!r} was built from config {source}, which no longer exists; "
+            f"restore it or re-run the stage with the robot's current config"
+        )
+    config = load_robot(source)
+    if config.sha256 != record["sha256"]:
+        raise ConfigError(
+            f"{where}: robot {record['name']!r} config {source} changed since it was recorded "
+            f"(sha256 {record['sha256'][:12]}, now {config.sha256[:12]}); re-run the pipeline to rebuild with it"
+        )
+    return config
 
 
 def _point(value: object, where: str) -> BodyPoint:
@@ -227,6 +282,13 @@ def _parse(data: dict, path: Path, sha256: str) -> RobotConfig:
             f"{where}: root_body {root_body!r} is not the body of any [[ik]] pair (their bodies: {bodies}); {hint}"
         )
 
+    approximate = data.get("approximate_slots", {})
+    for slot, reason in approximate.items():
+        if slot not in slots_seen or not isinstance(reason, str) or not reason:
+            raise ConfigError(
+                f"{where}: [approximate_slots].{slot} must name a slot of [joints] ({sorted(slots_seen)}) "
+                f"with a reason string, got {reason!r}"
+            )
     speed = float(data.get("max_joint_speed_rad_s", 20.0))
     if not speed > 0:
         raise ConfigError(f"{where}: max_joint_speed_rad_s must be > 0, got {speed}")
@@ -245,4 +307,5 @@ def _parse(data: dict, path: Path, sha256: str) -> RobotConfig:
         actuators=parse_actuators(data["actuators"], where) if "actuators" in data else None,
         source=path,
         sha256=sha256,
+        approximate_slots=tuple(approximate.items()),
     )

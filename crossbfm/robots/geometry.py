@@ -1,6 +1,8 @@
-"""Collision geometry of a robot: lowest points over time and self-contacts.
+"""The geometry a robot touches the ground with: lowest points over time.
 
-Lowest points are exact for MuJoCo's primitives; a collision mesh is reduced to its extreme
+Every body counts: its collision geoms, or, where a body has none (a forearm or a thigh drawn but
+never given a collision shape), its visual geoms, so a hand pushed through the floor is seen by
+the lowest point, the penetration metric and the ground shift alike. Lowest points are exact for MuJoCo's primitives; a collision mesh is reduced to its extreme
 vertices along 256 evenly spread directions (measured error under 1 mm on the G1 links,
 tests/test_robots.py checks it against all vertices), vectorised over
 frames, so a whole clip costs a few small matrix products per geom.
@@ -24,13 +26,30 @@ _DIRECTIONS = _fibonacci_directions(256)
 _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _MESH = 2, 3, 4, 5, 6, 7
 
 
+VISUAL_GROUPS = 3
+"""Geoms in groups ``0 .. VISUAL_GROUPS - 1`` are visual (what MuJoCo's viewer draws by default)."""
+
+
 class CollisionGeometry:
-    """The collision geoms of a compiled model: ``contype`` or ``conaffinity`` non-zero, or in
-    group 3 (Menagerie's collision group, used by models that collide through explicit pairs)."""
+    """The ground-contact geoms of a compiled model (planes excluded).
+
+    A geom collides when its ``contype`` or ``conaffinity`` is non-zero or it is in group 3
+    (Menagerie's collision group, used by models that collide through explicit pairs). Each body
+    contributes its colliding geoms, or its visual geoms (groups 0-2) where it has no colliding one.
+
+    Attributes:
+        geom_ids: ``(G,)`` the geoms used.
+        bodies_without_collision: Ids of the bodies whose visual geoms stand in (sorted).
+    """
 
     def __init__(self, model) -> None:
-        collides = (model.geom_contype != 0) | (model.geom_conaffinity != 0) | (model.geom_group == 3)
-        self.geom_ids = np.flatnonzero(collides & (model.geom_type != 0))  # planes excluded
+        solid = model.geom_type != 0  # planes excluded
+        collides = solid & ((model.geom_contype != 0) | (model.geom_conaffinity != 0) | (model.geom_group == 3))
+        visual = solid & ~collides & (model.geom_group < VISUAL_GROUPS)
+        colliding_bodies = set(model.geom_bodyid[collides].tolist())
+        stand_in = visual & ~np.isin(model.geom_bodyid, sorted(colliding_bodies))
+        self.bodies_without_collision = tuple(sorted(set(model.geom_bodyid[stand_in].tolist())))
+        self.geom_ids = np.flatnonzero(collides | stand_in)
         self.geom_body = model.geom_bodyid[self.geom_ids].copy()
         self.types = model.geom_type[self.geom_ids].copy()
         self.sizes = model.geom_size[self.geom_ids].copy()
@@ -44,7 +63,7 @@ class CollisionGeometry:
                 self.hull_vertices[k] = np.ascontiguousarray(vertices[extreme].T)  # (3, V)
 
     def lowest_point_z(self, geom_xpos: np.ndarray, geom_xmat: np.ndarray, bodies: np.ndarray | None = None) -> np.ndarray:
-        """``(T,)`` lowest world z [m] of the collision geoms (of ``bodies`` only, if given).
+        """``(T,)`` lowest world z [m] of the ground-contact geoms (of ``bodies`` only, if given).
 
         Args:
             geom_xpos: ``(T, ngeom, 3)`` geom positions (``data.geom_xpos`` per frame).

@@ -129,7 +129,7 @@ def _align_unit(ctx: StageContext, unit: UnitSpec, out_dir: Path) -> Mapping:
     from crossbfm.datasets.human_mcap import MOTION_TOPIC as HUMAN_TOPIC
     from crossbfm.datasets.robot_motion import MOTION_TOPIC as ROBOT_TOPIC
     from crossbfm.datasets.robot_motion import read_robot_motion
-    from crossbfm.robots import load_robot
+    from crossbfm.stages.retarget import recorded_robot
 
     clip, robot = unit.labels["clip"], unit.labels["robot"]
     motion_path = ctx.input("retarget").unit_dir(unit.name) / "motion.mcap"
@@ -137,7 +137,7 @@ def _align_unit(ctx: StageContext, unit: UnitSpec, out_dir: Path) -> Mapping:
     _check_timeline(human_times, _log_times(motion_path, ROBOT_TOPIC), clip, robot, motion_path)
     motion = read_robot_motion(motion_path)
 
-    config = load_robot(robot)
+    config = recorded_robot(ctx.input("retarget"), robot)
     scale_m = json.loads((ctx.shared_dir / ROBOT_STATS_FILE).read_text())[robot]["scale_m"]
     slots, slot_present = slot_angles(motion.joint_pos_rad, motion.joint_names, config.joint_slots)
     key_present = motion.key_present.astype(np.float64)

@@ -171,11 +171,12 @@ def _split(ctx: StageContext) -> dict[str, tuple[str, ...]]:
 def _tracking(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> dict:
     from crossbfm.evaluate.rollout import TrackerRollout, summarise
     from crossbfm.robots import compile_robot
+    from crossbfm.stages.retarget import recorded_robot
     from crossbfm.stages.tracker import build_references, resolve_device
     from crossbfm.tracker.corpus import write_corpus
 
     p: EvaluateParams = ctx.params
-    robot = compile_robot(robot_name)
+    robot = compile_robot(recorded_robot(ctx.input("retarget"), robot_name))
     splits = _split(ctx)
     clips = splits["train"] + splits["validation"]
     references = build_references(ctx, robot, clips)  # oracle latents (tracker.latent_source's default)
@@ -252,11 +253,11 @@ def _reward(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> 
     from crossbfm.evaluate.rollout import TrackerRollout
     from crossbfm.robots import compile_robot
     from crossbfm.stages.label import LABELS_FILE
-    from crossbfm.stages.retarget import MOTION_FILE
+    from crossbfm.stages.retarget import MOTION_FILE, recorded_robot
     from crossbfm.stages.tracker import build_references, encode_clip, resolve_device, unified_encoder
     from crossbfm.tracker.corpus import write_corpus
 
-    robot = compile_robot(robot_name)
+    robot = compile_robot(recorded_robot(ctx.input("retarget"), robot_name))
     clips = _split(ctx)["train"]
     retarget = ctx.input("retarget")
 

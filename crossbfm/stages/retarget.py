@@ -5,7 +5,10 @@ and writing ``motion.mcap`` (:mod:`crossbfm.datasets.robot_motion`); its metrics
 figures of :mod:`crossbfm.retarget.metrics`. A unit's fingerprint holds the robot config's
 sha256 and the hash of the model files, so editing a robot re-runs only that robot's units.
 ``finalize`` writes ``summary.json``: per robot, the metrics averaged over clips (worst case for
-maxima and lowest points), also returned as the stage metrics.
+maxima and lowest points), also returned as the stage metrics; and ``robot_configs.json``: per
+robot, the config file it was built from (absolute path) and that file's sha256. Every later stage
+and command (align, tracker, evaluate, view, release) takes its robots from that record
+(:func:`recorded_robot`), so a robot given to retarget by ``.toml`` path works everywhere.
 
 Robots whose model does not resolve (the Fourier N1 needs ``$CROSSBFM_ROBOT_PATH``) are left
 out with the reason in the stage metrics when ``missing_robots = "skip"`` (the default), or
@@ -22,12 +25,22 @@ from pathlib import Path
 from typing import Literal
 
 from crossbfm.errors import ConfigError, InputError
-from crossbfm.pipeline.stage import JSONValue, Params, Stage, StageContext, UnitRecord, UnitSpec, unit_name
+from crossbfm.pipeline.stage import (
+    JSONValue,
+    Params,
+    Stage,
+    StageContext,
+    StageEntry,
+    UnitRecord,
+    UnitSpec,
+    unit_name,
+)
 
 MOTION_FILE = "motion.mcap"
 SUMMARY_FILE = "summary.json"
 HUMAN_FILE = "human.mcap"
 CATALOG_FILE = "catalog.json"
+ROBOT_CONFIGS_FILE = "robot_configs.json"
 _MAX_KEYS = ("key_body_error_max_m", "joint_limit_violations", "joint_limit_max_overshoot_rad", "ik_iterations_max")
 
 
@@ -165,14 +178,32 @@ class RetargetStage(Stage):
         return {"clip": clip, "robot": robot_name, **result.metrics}
 
     def finalize(self, ctx: StageContext, units: Mapping[str, UnitRecord], out_dir: Path) -> Mapping[str, JSONValue]:
-        _, missing = self._robots(ctx.params)
+        configs, missing = self._robots(ctx.params)
         per_robot: dict[str, list[Mapping[str, JSONValue]]] = {}
         for record in units.values():
             per_robot.setdefault(str(record.metrics["robot"]), []).append(record.metrics)
         summary = {robot: _aggregate(rows) for robot, rows in sorted(per_robot.items())}
         metrics = {"robots": summary, "robots_left_out": missing}
         (out_dir / SUMMARY_FILE).write_text(json.dumps(metrics, indent=1, sort_keys=True) + "\n")
+        records = {c.name: c.record() for c in configs if c.name in per_robot}
+        (out_dir / ROBOT_CONFIGS_FILE).write_text(json.dumps(records, indent=1, sort_keys=True) + "\n")
         return metrics
+
+
+def recorded_robot(retarget: StageEntry, robot: str):
+    """The :class:`~crossbfm.robots.RobotConfig` ``robot`` was retargeted with, read from the path the
+    retarget entry recorded and checked against its recorded sha256 (a registry name or a ``.toml``
+    path given to retarget alike)."""
+    from crossbfm.robots.config import load_recorded_robot
+
+    where = f"retarget entry {retarget.key[:12]} ({retarget.path})"
+    path = retarget.file(ROBOT_CONFIGS_FILE)
+    if not path.is_file():
+        raise InputError(f"{where}: no {ROBOT_CONFIGS_FILE}; re-run the retarget stage")
+    records = json.loads(path.read_text())
+    if robot not in records:
+        raise ConfigError(f"{where}: robot {robot!r} was not retargeted; robots: {sorted(records)}")
+    return load_recorded_robot(records[robot], where)
 
 
 def _aggregate(rows: list[Mapping[str, JSONValue]]) -> dict[str, JSONValue]:

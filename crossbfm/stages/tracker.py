@@ -80,13 +80,13 @@ class TrackerStage(Stage):
             raise ConfigError(f"the tracker stage needs mjlab ({error}); install with scripts/install.sh") from None
 
     def units(self, ctx: StageContext) -> Sequence[UnitSpec]:
-        from crossbfm.robots import load_robot
+        from crossbfm.stages.retarget import recorded_robot
 
         p: TrackerParams = ctx.params
         clips = _train_clips(ctx)
         specs = []
         for robot in _robots(ctx):
-            config = load_robot(robot)
+            config = recorded_robot(ctx.input("retarget"), robot)
             reads = {
                 "ingest": None,
                 "retarget": tuple(unit_name(c, robot) for c in clips),
@@ -115,13 +115,14 @@ class TrackerStage(Stage):
         import torch
 
         from crossbfm.robots import compile_robot
+        from crossbfm.stages.retarget import recorded_robot
         from crossbfm.tracker.corpus import write_corpus
         from crossbfm.tracker.task import TaskConfig
         from crossbfm.tracker.train import TrainSettings, train_tracker
 
         p: TrackerParams = ctx.params
         robot_name, conditioning, seed = unit.labels["robot"], unit.labels["conditioning"], int(unit.labels["seed"])
-        robot = compile_robot(robot_name)
+        robot = compile_robot(recorded_robot(ctx.input("retarget"), robot_name))
         out_dir.mkdir(parents=True, exist_ok=True)
         corpus = write_corpus(
             out_dir / REFERENCE_FILE, build_references(ctx, robot, _train_clips(ctx), p.latent_source)

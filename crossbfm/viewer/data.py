@@ -15,6 +15,7 @@ import numpy as np
 from crossbfm.datasets.human import HumanMotion
 from crossbfm.errors import ConfigError, InputError
 from crossbfm.pipeline.stage import StageEntry, unit_name
+from crossbfm.robots.config import RobotConfig
 
 ENCODER_VARIANT = "unified"
 
@@ -24,6 +25,7 @@ class RobotTrack:
     """One robot on the clip's timeline.
 
     Attributes:
+        config: The robot's config, as the retarget stage recorded it (a registry name or a path).
         qpos: ``(T, nq)`` generalised positions (free joint first).
         slot_pos_rad: ``(T, 33)`` canonical joint-slot angles, or ``None`` without the align stage.
         slot_present: ``(33,)`` bool, which slots the robot fills (``None`` with ``slot_pos_rad``).
@@ -31,6 +33,7 @@ class RobotTrack:
     """
 
     robot: str
+    config: RobotConfig
     qpos: np.ndarray
     slot_pos_rad: np.ndarray | None = None
     slot_present: np.ndarray | None = None
@@ -103,6 +106,7 @@ def load_view_clip(pipeline, clip: str | None = None, robots: tuple[str, ...] = 
     """
     from crossbfm.datasets.human_mcap import read_human_motion
     from crossbfm.stages.ingest import MOTION_FILE
+    from crossbfm.stages.retarget import recorded_robot
 
     ingest, retarget = pipeline.entry("ingest"), pipeline.entry("retarget")
     if ingest is None or retarget is None:
@@ -127,7 +131,7 @@ def load_view_clip(pipeline, clip: str | None = None, robots: tuple[str, ...] = 
         if len(qpos) != human.num_frames:
             raise InputError(f"clip {clip!r} robot {robot!r}: {len(qpos)} frames but the human clip has {human.num_frames}")
         slots, present = _slots(align, clip, robot) if align is not None else (None, None)
-        tracks[robot] = RobotTrack(robot, qpos, slots, present, cosines.get(robot))
+        tracks[robot] = RobotTrack(robot, recorded_robot(retarget, robot), qpos, slots, present, cosines.get(robot))
     return ViewClip(clip, human, tracks)
 
 

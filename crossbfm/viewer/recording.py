@@ -149,4 +149,5 @@ def log_view(rec, view: ViewClip, robot_models: dict | None = None) -> None:
     indexes = _indexes(view)
     log_human(rec, view, indexes)
     for robot in view.robots:
-        log_robot(rec, view, (robot_models or {}).get(robot) or compile_robot(robot), indexes)
+        model = (robot_models or {}).get(robot) or compile_robot(view.robots[robot].config)
+        log_robot(rec, view, model, indexes)
