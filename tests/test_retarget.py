@@ -10,7 +10,7 @@ import pytest
 
 from crossbfm.datasets.bvh import load_bvh
 from crossbfm.datasets.robot_motion import read_robot_motion, write_robot_motion
-from crossbfm.errors import InputError
+from crossbfm.errors import ConfigError, InputError
 from crossbfm.retarget.compare import joint_mae_rad, read_reference_csv
 from crossbfm.retarget.retargeter import retarget_clip
 from crossbfm.retarget.targets import compute_scales, robot_ik_points_w, scaled_joint_positions_w
@@ -212,3 +212,33 @@ def test_slot_signs_agree_with_g1_on_the_same_clip(lafan_dir, g1, robot_path):
             assert correlation > 0.0, (name, slot, correlation)
             correlations.append(correlation)
         assert len(correlations) >= 5 and np.median(correlations) > 0.8, (name, correlations)
+
+
+@pytest.mark.slow
+def test_robot_given_by_path_works_in_align_and_the_viewer(tmp_path):
+    """retarget records a path-given config (source, sha256); align and view take it from there."""
+    import json
+
+    import crossbfm.pipeline as pipeline
+    from crossbfm.robots.config import CONFIG_DIR
+    from crossbfm.stages.retarget import ROBOT_CONFIGS_FILE, recorded_robot
+    from crossbfm.viewer import load_view_clip
+
+    config = tmp_path / "configs" / "my_g1.toml"
+    config.parent.mkdir()
+    config.write_text((CONFIG_DIR / "g1.toml").read_text().replace('name = "g1"', 'name = "my_g1"'))
+    overrides = {
+        "ingest.duration_s": 6.0, "ingest.clips_per_behaviour": 1, "ingest.clips": ("walk*",),
+        "retarget.robots": [str(config)],
+    }
+    report = pipeline.run(until="align", workspace=tmp_path / "ws", overrides=overrides, jobs=1)
+    assert report.stages["align"]["metrics"]["scale_m"].keys() == {"my_g1"}
+    store = pipeline.open_pipeline(tmp_path / "ws", overrides=overrides)
+    retarget = store.entry("retarget")
+    record = json.loads(retarget.file(ROBOT_CONFIGS_FILE).read_text())["my_g1"]
+    assert record["source"] == str(config.resolve()) and len(record["sha256"]) == 64
+    view = load_view_clip(store)
+    assert list(view.robots) == ["my_g1"] and view.robots["my_g1"].config.source == config.resolve()
+    config.write_text(config.read_text() + "\n# edited after the run\n")
+    with pytest.raises(ConfigError, match="my_g1.*changed since it was recorded"):
+        recorded_robot(retarget, "my_g1")

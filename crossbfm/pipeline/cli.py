@@ -20,7 +20,7 @@ from typing import Annotated
 
 import typer
 
-from crossbfm.errors import CrossBFMError, IntegrityError
+from crossbfm.errors import IntegrityError
 from crossbfm.pipeline.cli_options import ConfigFile, Graph, Last, Quiet, Sets, Workspace, open_from_options
 from crossbfm.pipeline.config import params_to_toml
 from crossbfm.pipeline.store import DEFAULT_WORKSPACE
@@ -195,33 +195,6 @@ def stages(graph: Graph = None) -> None:
 
 
 @app.command()
-def robots() -> None:
-    """The shipped robot configs: where each model resolves from, joints, filled slots, key bodies."""
-    from rich.table import Table
-
-    from crossbfm.robots import available_robots, load_robot
-    from crossbfm.robots.resolve import resolve_model
-
-    table = Table("robot", "joints", "slots", "key bodies", "model (Menagerie folder/file)")
-    for name in available_robots():
-        config_ = load_robot(name)
-        try:
-            path = resolve_model(config_)
-            model = f"{path.parent.name}/{path.name}"
-        except CrossBFMError:
-            model = "[red]not found[/red] (add its folder to $CROSSBFM_ROBOT_PATH)"
-        key_bodies = sum(point is not None for point in config_.key_bodies)
-        table.add_row(
-            name,
-            str(len(config_.joint_slots)),
-            f"{len({j.slot for j in config_.joint_slots})}/33",
-            f"{key_bodies}/8",
-            model,
-        )
-    _console().print(table)
-
-
-@app.command()
 def config(
     workspace: Workspace = DEFAULT_WORKSPACE, config: ConfigFile = None, set_: Sets = None, graph: Graph = None
 ) -> None:
@@ -230,13 +203,14 @@ def config(
 
 
 def _register_feature_commands() -> None:
-    """Feature packages add their commands (view, release, sweep, report) through a register(app) hook."""
+    """Feature packages add their commands (robots, view, release, sweep, report) through a register(app) hook."""
     from crossbfm.evaluate.cli import register as register_report
     from crossbfm.release.cli import register as register_release
+    from crossbfm.robots.cli import register as register_robots
     from crossbfm.sweeps.cli import register as register_sweeps
     from crossbfm.viewer.cli import register as register_viewer
 
-    for register in (register_viewer, register_release, register_sweeps, register_report):
+    for register in (register_robots, register_viewer, register_release, register_sweeps, register_report):
         register(app)
 
 

@@ -179,7 +179,7 @@ def _features(poser: _Poser, slots: np.ndarray, neutral_rot: dict[str, np.ndarra
     directions, rotations = poser.measure(slots)
     keys = list(rotations)
     turns = matrix_to_rotvec(np.stack([rotations[k] @ neutral_rot[k].T for k in keys])) if keys else []
-    return {f"direction {k}": v for k, v in directions.items()} | {f"turn {k}": t for k, t in zip(keys, turns)}
+    return {f"direction {k}": v for k, v in directions.items()} | {f"turn {k}": t for k, t in zip(keys, turns, strict=True)}
 
 
 def _difference(name: str, a: np.ndarray, b: np.ndarray) -> float:
