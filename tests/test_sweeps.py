@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 
+from crossbfm.align.phase import mean_cosine, phase_scan_clips
 from crossbfm.datasets.canonical import CANONICAL_DIM, JOINT_MASK, JOINT_POS, JOINT_VEL, NUM_SLOTS, write_canonical
 from crossbfm.encoder.dataset import EncoderCorpus
 from crossbfm.encoder.model import EncoderConfig
@@ -33,7 +34,7 @@ from crossbfm.sweeps.corruptions import (
     joint_bias_vector,
     joint_present_mask,
 )
-from crossbfm.sweeps.evaluate import deploy_point
+from crossbfm.sweeps.evaluate import deploy_point, injected_offsets
 from crossbfm.sweeps.report import COLUMNS, TRACKING_COLUMNS, sweep_rows, write_plot
 
 torch.set_num_threads(1)
@@ -174,18 +175,51 @@ def test_per_clip_offsets_are_drawn_independently_per_clip():
 @pytest.mark.parametrize("delta", [-5, 3, 7])
 def test_shift_is_recovered_exactly_by_the_phase_scan(trained, delta):
     clean = deploy(trained, Corruption("clean"))
-    assert clean["phase_offset_frames"] == 0 and clean["alignment"] > 0.5
+    assert clean["phase_offset_global_frames"] == 0 and clean["alignment"] > 0.5
+    assert clean["clips_recovered"] == clean["clips"] == len(CORPUS.validation_clips)  # 0 injected, 0 found
     shifted = deploy(trained, Corruption("shift", delta))
-    assert shifted["phase_offset_frames"] == delta
-    assert set(shifted["clip_phase_offsets"].values()) == {delta}
+    assert shifted["phase_offset_global_frames"] == delta
+    assert set(shifted["clip_phase_offsets"].values()) == {delta} and shifted["clips_recovered"] == shifted["clips"]
     assert shifted["alignment"] < clean["alignment"] - 0.05
     assert shifted["phase_cosine"] > clean["alignment"] - 0.03  # realigned, most of the loss comes back
+    assert shifted["phase_cosine"] == pytest.approx(shifted["phase_cosine_global"], abs=1e-12)  # one offset
 
 
 def test_per_clip_offsets_are_found_clip_by_clip(trained):
+    clean = deploy(trained, Corruption("clean"))
     point = deploy(trained, Corruption("clip_offset", 6))
-    assert point["clip_offsets_recovered"] == len(CORPUS.validation_clips)
-    assert point["clip_phase_offsets"] == point["clip_offsets_drawn"]
+    injected = point["clip_offsets_injected"]
+    assert len(set(injected.values())) == len(injected)  # the clips got different offsets
+    assert point["clip_phase_offsets"] == injected and point["clips_recovered"] == len(CORPUS.validation_clips)
+    # back-shifting each clip by its own phase brings the cosine back to the clean level; one global
+    # offset cannot
+    assert point["phase_cosine"] > clean["alignment"] - 0.03
+    assert point["phase_cosine_global"] < point["phase_cosine"] - 0.005  # offsets -2 and 0: one clip stays 2 off
+
+
+def test_per_clip_phase_recovery_is_exact_when_labels_are_a_known_function_of_the_frames():
+    """Labels f(frames) and predictions f(corrupted frames): every offset found, cos@phase = clean exactly."""
+    rng = np.random.default_rng(5)
+    mix = rng.normal(size=(NUM_SLOTS, 256))
+
+    def f(frames):
+        y = np.tanh(frames[:, JOINT_POS].astype(np.float64) @ mix)
+        return 16 * y / np.linalg.norm(y, axis=1, keepdims=True)
+
+    clips = sorted(CORPUS.labels)
+    frames = {c: CORPUS.features["robot_a"][c] for c in clips}
+    labels = [f(frames[c]) for c in clips]
+    clean = mean_cosine(np.concatenate([f(frames[c]) for c in clips]), np.concatenate(labels))
+    k = 8
+    corruption = Corruption("clip_offset", k)
+    injected = injected_offsets(corruption, clips, seed=0)
+    assert len(set(injected.values())) >= 4  # clips moved by different amounts
+    predicted = [f(corrupt_clip(frames[c], corruption, clip=c, seed=0, fps_hz=FPS_HZ)) for c in clips]
+    phase = phase_scan_clips(predicted, labels, max_offset=k + 2)
+    assert dict(zip(clips, phase.clip_offsets, strict=True)) == injected
+    assert phase.cosine_per_clip == pytest.approx(clean, abs=1e-12) and clean == pytest.approx(1.0, abs=1e-9)
+    assert phase.cosine_global < clean - 0.01  # the single corpus offset leaves clips misaligned
+    assert mean_cosine(np.concatenate(predicted), np.concatenate(labels)) < phase.cosine_global
 
 
 def test_grid_and_cli_grid_parsing():
@@ -296,16 +330,25 @@ def test_stage_writes_the_table_csv_and_plot(workspace):
         "clip_offset__3",
     ]
     rows = {r["corruption"]: r for r in table}
-    assert all(r[c] == "" for r in table for c in TRACKING_COLUMNS)  # ready for closed-loop columns
+    assert all(r[c] == "" for r in table for c in TRACKING_COLUMNS)  # this graph reads no tracker
     assert float(rows["clean"]["gap_remaining"]) == 1.0 and rows["bias__x0"]["alignment"] == rows["clean"]["alignment"]
-    assert int(rows["shift__4"]["phase_offset_frames"]) == 4
+    assert int(rows["shift__4"]["phase_offset_global_frames"]) == 4
+    assert rows["shift__4"]["clip_phase_histogram"] == "4:2" and rows["shift__4"]["clips_recovered"] == "2"
+    injected = {c: clip_offset_frames(0, c, 3) for c in CORPUS.validation_clips}
+    per_clip = rows["clip_offset__3"]
+    assert per_clip["clips"] == "2" and float(per_clip["phase_cosine"]) >= float(per_clip["phase_cosine_global"])
+    with open(entry.file("corruption_clips.csv"), newline="") as f:
+        clips = [r for r in csv.DictReader(f) if r["corruption"] == "clip_offset__3"]
+    assert {r["clip"]: int(r["offset_injected_frames"]) for r in clips} == injected
+    found = [int(r["phase_offset_frames"]) for r in clips]
+    assert int(per_clip["clips_recovered"]) == sum(f == injected[r["clip"]] for f, r in zip(found, clips, strict=True))
     assert float(rows["shift__4"]["gap_remaining"]) < 0.95 and float(rows["noise__0.2"]["gap_remaining"]) < 0.95
     assert rows["bias__x8"]["magnitude_unit"] == "x 0.027 rad rms"
     markdown = entry.file("corruption.md").read_text()
     assert (
         "| clean | 0 | 0.7" in markdown
         and "| bias__x8 | 8 x 0.027 rad rms |" in markdown
-        and "tracking_success_rate" in markdown
+        and "Tracking: no tracker" in markdown
     )
     png = entry.file("corruption.png").read_bytes()
     assert png.startswith(b"\x89PNG") and len(png) > 10_000
@@ -313,7 +356,8 @@ def test_stage_writes_the_table_csv_and_plot(workspace):
     points = [entry.unit(n)["metrics"] for n in entry.unit_names]
     write_plot(sweep_rows(points), workspace / "again.png")
     assert (workspace / "again.png").read_bytes() == png
-    assert entry.metrics["points"]["shift__4"]["phase_offset_frames"] == 4
+    assert entry.metrics["points"]["shift__4"]["phase_offset_global_frames"] == 4
+    assert entry.metrics["tracking"].startswith("no tracker")
 
 
 def test_rerun_reuses_points_and_an_added_point_runs_alone(workspace):
@@ -330,7 +374,7 @@ def test_rerun_reuses_points_and_an_added_point_runs_alone(workspace):
     assert [u["outputs"] for u in after["units"]] == [u["outputs"] for u in before["units"]]
     report = run_sweep(workspace, **{"sweep.shift_frames": [4, -2]})
     assert (report.stages["sweep"]["units_built"], report.stages["sweep"]["units_reused"]) == (1, 6)
-    assert report.stages["sweep"]["metrics"]["points"]["shift__-2"]["phase_offset_frames"] == -2
+    assert report.stages["sweep"]["metrics"]["points"]["shift__-2"]["phase_offset_global_frames"] == -2
     # the other robot is another set of points; switching back reuses the first set
     report = run_sweep(workspace, **{"sweep.robot": "robot_b"})
     assert report.stages["sweep"]["units_built"] == 6 and report.stages["sweep"]["metrics"]["robot"] == "robot_b"
@@ -352,11 +396,17 @@ def test_bad_sweep_configuration_is_refused_before_work(workspace, tmp_path):
 
 
 def test_training_regime_retrains_with_one_robot_corrupted(workspace):
-    grid = {"sweep.bias": [], "sweep.noise_rad": [0.3], "sweep.shift_frames": [], "sweep.clip_offset_frames": []}
+    grid = {"sweep.bias": [], "sweep.noise_rad": [0.3], "sweep.shift_frames": [], "sweep.clip_offset_frames": [3]}
     report = run_sweep(workspace, **{"sweep.regime": "train", **grid})
-    assert report.stages["sweep"]["units_built"] == 2
+    assert report.stages["sweep"]["units_built"] == 3
     entry = sweep_entry(workspace, **{"sweep.regime": "train", **grid})
-    clean, noisy = (entry.unit(n)["metrics"] for n in ("clean", "noise__0.3"))
+    clean, noisy, offset = (entry.unit(n)["metrics"] for n in ("clean", "noise__0.3", "clip_offset__3"))
+    # the per-clip recovery is scored in this regime too: every clip's phase found and counted
+    assert clean["clips_recovered"] == clean["clips"] == 2 and set(clean["clip_phase_offsets"].values()) == {0}
+    assert offset["clip_offsets_injected"] == {c: clip_offset_frames(0, c, 3) for c in CORPUS.validation_clips}
+    assert offset["clips_recovered"] == sum(
+        offset["clip_phase_offsets"][c] == o for c, o in offset["clip_offsets_injected"].items()
+    )
     unified = report.stages["encoder"]["metrics"]["alignment"]
     # the clean retraining repeats the encoder stage's own training (same configuration and seed)
     assert clean["alignment"] == pytest.approx(unified["robot_a"], abs=1e-5)
@@ -406,4 +456,4 @@ def test_sweep_on_the_embedded_default_pipeline(tmp_path_factory):
     assert list(points) == ["clean", "bias__x0", "bias__x8", "noise__0.2", "shift__3", "clip_offset__3"]
     assert points["bias__x0"] == points["clean"]
     assert points["shift__3"]["alignment"] < points["clean"]["alignment"]
-    assert points["shift__3"]["phase_offset_frames"] == 3
+    assert points["shift__3"]["phase_offset_global_frames"] == 3 and points["shift__3"]["clips_recovered"] > 0

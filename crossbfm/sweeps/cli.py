@@ -5,7 +5,10 @@ brings ingest .. encoder up to date (cached stages are skipped) and then the swe
 graph :data:`crossbfm.sweeps.graph.SWEEP_STAGES`. ``--grid`` gives the whole grid: the kinds it
 names get those magnitudes and the kinds it does not name are left out (without ``--grid`` the
 configured or default grid is used). Kinds: ``bias`` (multiples of 0.027 rad rms), ``noise``
-(sigma, rad), ``shift`` (delta, frames), ``clip_offset`` (k, frames).
+(sigma, rad), ``shift`` (delta, frames), ``clip_offset`` (k, frames). Where the workspace's
+tracker stage is up to date for the configuration (and without ``--no-tracking``), the sweep runs in
+the tracking graph and fills the closed-loop tracking columns in the deployment regime; it never
+trains a tracker itself.
 """
 
 from __future__ import annotations
@@ -18,7 +21,6 @@ from crossbfm.errors import ConfigError
 from crossbfm.pipeline.cli_options import ConfigFile, Quiet, Sets, Workspace, open_from_options
 from crossbfm.pipeline.store import DEFAULT_WORKSPACE
 
-SWEEP_GRAPH = "crossbfm.sweeps.graph:SWEEP_STAGES"
 GRID_FIELDS = {"bias": "bias", "noise": "noise_rad", "shift": "shift_frames", "clip_offset": "clip_offset_frames"}
 
 
@@ -54,18 +56,24 @@ def corruption(
     grid: Annotated[
         list[str] | None, typer.Option(help="KIND=V1,V2 (repeatable; bias, noise, shift, clip_offset).")
     ] = None,
+    tracking: Annotated[
+        bool, typer.Option(help="Fill the tracking columns where the workspace's trackers are up to date.")
+    ] = True,
     jobs: Annotated[int | None, typer.Option("--jobs", "-j", help="Parallel units (default: number of cores).")] = None,
     wait: Annotated[bool, typer.Option(help="Wait for the workspace lock instead of exiting.")] = False,
     workspace: Workspace = DEFAULT_WORKSPACE,
     config: ConfigFile = None,
     set_: Sets = None,
     quiet: Quiet = False,
-    graph: Annotated[str, typer.Option("--graph", help="Stage graph, module:ATTR.", hidden=True)] = SWEEP_GRAPH,
+    graph: Annotated[
+        str | None, typer.Option("--graph", help="Stage graph, module:ATTR (default: the sweep graphs).", hidden=True)
+    ] = None,
 ) -> None:
-    """Retarget-corruption ablation: one robot's encoder input corrupted, alignment and phase per grid point."""
+    """Retarget-corruption ablation: one robot's encoder input corrupted; alignment, phase and tracking per grid point."""
     from rich.console import Console
 
     from crossbfm.pipeline.reporting import RichReporter
+    from crossbfm.sweeps.graph import corruption_pipeline
 
     overrides: dict[str, Any] = {}
     if robot is not None:
@@ -74,12 +82,16 @@ def corruption(
         overrides["sweep.regime"] = regime
     if grid:
         overrides.update(grid_overrides(grid))
-    pipeline = open_from_options(workspace, config, set_, graph, command_overrides=overrides)
+
+    def open_graph(chosen: Any) -> Any:
+        return open_from_options(workspace, config, set_, chosen, command_overrides=overrides)
+
+    pipeline = open_graph(graph) if graph is not None else corruption_pipeline(open_graph, tracking)
     pipeline.run(until="sweep", jobs=jobs, wait=wait, reporter=RichReporter(quiet))
     entry = pipeline.entry("sweep")
     console = Console(quiet=quiet)
     console.print(entry.file("corruption.md").read_text(), markup=False, highlight=False)
-    for name in ("corruption.csv", "corruption.png"):
+    for name in ("corruption.csv", "corruption_clips.csv", "corruption.png"):
         console.print(f"{name}: {entry.file(name)}", markup=False, highlight=False)
 
 

@@ -9,9 +9,11 @@
 
 Scores (validation clips, every frame): ``alignment`` (mean cosine of the prediction to the G1
 label z* at zero phase) and its random-latent baseline (:func:`crossbfm.encoder.latent_metrics`),
-and the phase scan: the offset delta maximising the frame-weighted mean cosine of prediction
-``t`` to label ``t + delta`` over all validation clips, the cosine there, and each clip's own best
-offset (:func:`phase_scan_clips`).
+and the phase scans (:func:`crossbfm.align.phase.phase_scan_clips`): each clip's own offset delta
+maximising the mean cosine of prediction ``t`` to label ``t + delta``, and ``phase_cosine``, the
+mean cosine once every clip is back-shifted by its own offset (the paper's recovery of per-clip
+timing errors); the single offset of the whole corpus and the cosine there as the global
+columns; and how many clips' injected offsets the per-clip scan found back exactly.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from crossbfm.align.phase import phase_scan
+from crossbfm.align.phase import CorpusPhase, phase_scan_clips
 from crossbfm.encoder.dataset import EncoderCorpus
 from crossbfm.encoder.metrics import latent_metrics, mean_cosine
 from crossbfm.encoder.model import CrossEmbodimentEncoder, EncoderConfig
@@ -55,29 +57,6 @@ def corrupt_corpus(
     return EncoderCorpus(features, corpus.labels, corpus.train_clips, corpus.validation_clips)
 
 
-def phase_scan_clips(
-    predicted: Sequence[np.ndarray], labels: Sequence[np.ndarray], max_offset: int
-) -> tuple[int, float, list[int]]:
-    """Phase scan over several clips: ``(best delta, its cosine, [each clip's best delta])``.
-
-    The corpus curve is the mean of the clips' curves weighted by their overlap ``T - |delta|``;
-    ties go to the smallest ``|delta|`` as in :func:`crossbfm.align.phase.phase_scan`.
-    """
-    totals: dict[int, float] = {}
-    weights: dict[int, int] = {}
-    per_clip = []
-    for a, b in zip(predicted, labels, strict=True):
-        best, _, scores = phase_scan(a, b, max_offset)
-        per_clip.append(best)
-        for delta, score in scores.items():
-            overlap = len(a) - abs(delta)
-            totals[delta] = totals.get(delta, 0.0) + score * overlap
-            weights[delta] = weights.get(delta, 0) + overlap
-    curve = {delta: totals[delta] / weights[delta] for delta in totals}
-    best = max(curve, key=lambda d: (round(curve[d], 9), -abs(d)))
-    return best, curve[best], per_clip
-
-
 def score_robot(
     model: CrossEmbodimentEncoder,
     corpus: EncoderCorpus,
@@ -87,28 +66,47 @@ def score_robot(
     max_phase_offset: int,
     seed: int,
 ) -> dict[str, Any]:
-    """Alignment, random baseline and phase scan of ``robot`` on the validation clips of ``corpus``."""
+    """Alignment, random baseline and phase scans of ``robot`` on the validation clips of ``corpus``."""
     clips = corpus.validation_clips
     predicted = [encode_sequence(model, corpus.features[robot][c], context_frames=context_frames) for c in clips]
     labels = [corpus.labels[c] for c in clips]
     tables = latent_metrics({robot: np.concatenate(predicted)}, np.concatenate(labels), seed=seed)
-    offset, cosine, per_clip = phase_scan_clips(predicted, labels, max_phase_offset)
     return {
         "alignment": tables["alignment"][robot],
         "alignment_random": tables["alignment_random"][robot],
-        "phase_offset_frames": offset,
-        "phase_cosine": cosine,
-        "clip_phase_offsets": dict(zip(clips, per_clip, strict=True)),
+        **phase_metrics(clips, phase_scan_clips(predicted, labels, max_phase_offset)),
     }
 
 
+def phase_metrics(clips: Sequence[str], phase: CorpusPhase) -> dict[str, Any]:
+    """The point's phase figures: per-clip recovery (the headline ``phase_cosine``) and the global scan."""
+    return {
+        "phase_cosine": phase.cosine_per_clip,
+        "phase_offset_global_frames": phase.offset_global,
+        "phase_cosine_global": phase.cosine_global,
+        "clip_phase_offsets": dict(zip(clips, phase.clip_offsets, strict=True)),
+        "clip_phase_cosines": dict(zip(clips, phase.clip_cosines, strict=True)),
+    }
+
+
+def injected_offsets(corruption: Corruption, clips: Sequence[str], seed: int) -> dict[str, int]:
+    """The timing offset [frames] each clip's input received: 0 for the joint corruptions and
+    ``clean``, delta for ``shift``, the clip's own draw for ``clip_offset``."""
+    if corruption.kind == "clip_offset":
+        return {c: clip_offset_frames(seed, c, int(corruption.magnitude)) for c in clips}
+    delta = int(corruption.magnitude) if corruption.kind == "shift" else 0
+    return {c: delta for c in clips}
+
+
 def _offset_recovery(scores: Mapping[str, Any], corruption: Corruption, seed: int) -> dict[str, Any]:
-    """For ``clip_offset``: the offset each validation clip received and how many clips the scan found back."""
-    if corruption.kind != "clip_offset":
-        return {}
+    """The offset each validation clip received and how many clips the per-clip scan found back exactly."""
     found = scores["clip_phase_offsets"]
-    drawn = {c: clip_offset_frames(seed, c, int(corruption.magnitude)) for c in found}
-    return {"clip_offsets_drawn": drawn, "clip_offsets_recovered": sum(found[c] == drawn[c] for c in found)}
+    injected = injected_offsets(corruption, list(found), seed)
+    return {
+        "clip_offsets_injected": injected,
+        "clips_recovered": sum(found[c] == injected[c] for c in found),
+        "clips": len(found),
+    }
 
 
 def deploy_point(
