@@ -2,7 +2,7 @@
 
 ``pipeline sweep corruption [--robot R] [--regime deploy|train] [--grid KIND=V1,V2 ...] [-w WS] [--set ...]``
 brings ingest .. encoder up to date (cached stages are skipped) and then the sweep stage, in the
-graph :data:`crossbfm.sweeps.graph.SWEEP_STAGES`. ``--grid`` gives the whole grid: the kinds it
+graph :data:`crossbfm.sweeps.graph.SWEEP_STAGES` (or ``SWEEP_TRACKING_STAGES``, below). ``--grid`` gives the whole grid: the kinds it
 names get those magnitudes and the kinds it does not name are left out (without ``--grid`` the
 configured or default grid is used). Kinds: ``bias`` (multiples of 0.027 rad rms), ``noise``
 (sigma, rad), ``shift`` (delta, frames), ``clip_offset`` (k, frames). Where the workspace's

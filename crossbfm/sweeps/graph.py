@@ -13,8 +13,9 @@ from crossbfm.pipeline.engine import Pipeline
 from crossbfm.pipeline.registry import DEFAULT_STAGES, StageGraph
 from crossbfm.stages.sweep import SweepStage, TrackingSweepStage
 
-SWEEP_STAGES = tuple(DEFAULT_STAGES[:5]) + (SweepStage,)
-"""ingest, retarget, align, label, encoder, sweep."""
+SWEEP_STAGES = tuple(DEFAULT_STAGES[:6]) + (SweepStage,)
+"""ingest .. encoder, tracker, sweep. The sweep does not read the tracker stage (it never runs
+here); it is in the graph so that one configuration, ``tracker.*`` settings included, opens both graphs."""
 SWEEP_TRACKING_STAGES = tuple(DEFAULT_STAGES[:6]) + (TrackingSweepStage,)
 """ingest .. encoder, tracker, sweep with the closed-loop tracking columns."""
 
