@@ -114,7 +114,7 @@ def test_sweep_fills_the_tracking_columns_once_a_tracker_is_up_to_date(tmp_path_
         report = plain.run(until="sweep", jobs=1)
         assert report.stages["sweep"]["metrics"]["tracking"].startswith("no tracker")
 
-        pipeline.run(until="tracker", workspace=workspace, overrides=TRACKING, jobs=1)
+        open_graph(SWEEP_TRACKING_STAGES).run(until="tracker", jobs=1)  # trains the tiny G1 tracker
         chosen = corruption_pipeline(open_graph)
         assert chosen.graph.stages == SWEEP_TRACKING_STAGES
         assert corruption_pipeline(open_graph, tracking=False).graph.stages == SWEEP_STAGES
