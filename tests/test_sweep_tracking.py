@@ -97,7 +97,7 @@ TRACKING = {
 def test_sweep_fills_the_tracking_columns_once_a_tracker_is_up_to_date(tmp_path_factory):
     pytest.importorskip("mjlab", reason="mjlab (the tracker's simulator) is not installed")
     import crossbfm.pipeline as pipeline
-    from crossbfm.sweeps.graph import SWEEP_STAGES, SWEEP_TRACKING_STAGES, corruption_pipeline
+    from crossbfm.sweeps.graph import SWEEP_STAGES, SWEEP_TRACKING_STAGES, corruption_pipeline, sweep_graph
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv(
@@ -114,7 +114,7 @@ def test_sweep_fills_the_tracking_columns_once_a_tracker_is_up_to_date(tmp_path_
         report = plain.run(until="sweep", jobs=1)
         assert report.stages["sweep"]["metrics"]["tracking"].startswith("no tracker")
 
-        open_graph(SWEEP_TRACKING_STAGES).run(until="tracker", jobs=1)  # trains the tiny G1 tracker
+        open_graph(sweep_graph(tracking=True)).run(until="tracker", jobs=1)  # trains the tiny G1 tracker
         chosen = corruption_pipeline(open_graph)
         assert chosen.graph.stages == SWEEP_TRACKING_STAGES
         assert corruption_pipeline(open_graph, tracking=False).graph.stages == SWEEP_STAGES
