@@ -110,7 +110,7 @@ def _hash_model_files(mjcf_path: Path) -> tuple[str, set[Path]]:
         digest.update(path.name.encode() + b"\0" + hashlib.sha256(data).digest())
         if path.suffix != ".xml":
             continue
-        dirs = {kind: value.decode() for kind, value in _DIR_ATTR.findall(data)}
+        dirs = {kind.decode(): value.decode() for kind, value in _DIR_ATTR.findall(data)}
         for ref in sorted(set(_FILE_ATTR.findall(data))):
             name = ref.decode()
             bases = [dirs.get("meshdir"), dirs.get("texturedir"), dirs.get("assetdir"), ""]

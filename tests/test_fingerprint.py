@@ -1,0 +1,100 @@
+"""Fingerprint inputs that planning a run reads: library versions, robot-model digests through the
+workspace's file-digest cache, and what planning imports."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from importlib import metadata
+from pathlib import Path
+
+import pytest
+
+from crossbfm.pipeline import fingerprint
+from crossbfm.pipeline.registry import DEFAULT_STAGES
+from crossbfm.robots import resolve
+
+HEAVY_MODULES = ("numpy", "torch", "mujoco", "scipy", "mcap", "google.protobuf", "mjlab")
+
+
+def test_library_versions_from_folder_names_equal_the_installed_metadata():
+    names = sorted({name for stage in DEFAULT_STAGES for name in stage.libraries} | {"pytest", "no-such-dist-xyz"})
+    fingerprint._library_version.cache_clear()
+    for name in names:
+        try:
+            expected = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            expected = "absent"
+        assert fingerprint._library_version(name) == expected, name
+    # spelling variants of one distribution name are one name (PEP 503)
+    assert fingerprint._library_version("Mujoco_Warp") == fingerprint._library_version("mujoco-warp")
+
+
+def _model(tmp_path: Path) -> tuple[Path, Path]:
+    mesh = tmp_path / "assets" / "part.stl"
+    mesh.parent.mkdir()
+    mesh.write_bytes(b"solid part\nendsolid part\n")
+    xml = tmp_path / "robot.xml"
+    xml.write_text('<mujoco><compiler meshdir="assets"/><asset><mesh file="part.stl"/></asset></mujoco>')
+    return xml, mesh
+
+
+def test_model_digest_is_reused_while_files_are_unchanged_and_recomputed_after_any_write(tmp_path, monkeypatch):
+    xml, mesh = _model(tmp_path)
+    cache_file = tmp_path / "file_cache.json"
+    computed = []
+    hash_files = resolve._hash_model_files
+    monkeypatch.setattr(resolve, "_hash_model_files", lambda path: computed.append(path) or hash_files(path))
+
+    def digest() -> str:
+        cache = fingerprint.FileDigestCache(cache_file)  # a fresh process's view of the workspace
+        fingerprint.use_file_digests(cache)
+        try:
+            return resolve.model_files_sha256(xml)
+        finally:
+            cache.save()
+            fingerprint.use_file_digests(fingerprint.FileDigestCache())
+
+    first = digest()
+    assert digest() == first and len(computed) == 1  # second process: from the cache
+    assert set(json.loads(cache_file.read_text())["entries"][f"robot model {xml.resolve()}"][1]) == {
+        str(xml.resolve()),
+        str(mesh.resolve()),
+    }
+
+    # the same size and mtime put back: the ctime still tells the mesh was written
+    stat = mesh.stat()
+    mesh.write_bytes(b"solid PART\nendsolid PART\n")
+    os.utime(mesh, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    changed = digest()
+    assert changed != first and len(computed) == 2
+    assert changed == hash_files(xml.resolve())[0]
+
+    cache_file.write_bytes(b"\x00 not json")  # a damaged cache is an empty one
+    assert digest() == changed and len(computed) == 3
+
+
+def test_planning_a_run_imports_no_numerical_library(tmp_path):
+    """`pipeline status` computes every stage's key (code, libraries, robot models) without numpy,
+    torch or mujoco: what keeps a no-op run near interpreter start-up."""
+    script = (
+        "import sys\n"
+        "from crossbfm.pipeline import cli\n"
+        "try:\n"
+        f"    cli.main(['status', '--workspace', {str(tmp_path / 'ws')!r}])\n"
+        "except SystemExit as exc:\n"
+        "    assert not exc.code, exc.code\n"
+        f"print(sorted(m for m in {HEAVY_MODULES!r} if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert "ingest" in out.stdout, out.stdout  # the status table was printed
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
+
+
+@pytest.mark.parametrize("package", ["crossbfm.bfm", "crossbfm.robots", "crossbfm.retarget", "crossbfm.release"])
+def test_lazy_package_namespaces_export_what_they_list(package):
+    module = __import__(package, fromlist=["__all__"])
+    for name in module.__all__:
+        assert getattr(module, name) is not None, f"{package}.{name}"
