@@ -37,6 +37,7 @@ from crossbfm.retarget.metrics import FLOATING_M, PENETRATION_M
 from crossbfm.retarget.retargeter import retarget_clip
 from crossbfm.robots import compile_robot
 from crossbfm.robots.model import RobotModel
+from crossbfm.robots.resolve import robot_spec
 from crossbfm.rotations import matrix_to_quat
 
 CLIPS = ("dance1_subject1", "walk4_subject1", "fallAndGetUp1_subject1", "obstacles1_subject1")
@@ -61,7 +62,7 @@ PERCENT_KEYS = ("penetration_frames_share", "floating_frames_share")
 
 def _with_sites(robot: RobotModel) -> tuple[object, list[tuple[str, str]]]:
     """The robot model with a site on every IK point (mink FrameTask frames), and (frame, type)."""
-    spec = mujoco.MjSpec.from_file(str(robot.config.mjcf_path))
+    spec = robot_spec(robot.config)
     frames = []
     for k, pair in enumerate(robot.config.ik_pairs):
         if np.any(robot.ik_offsets_m[k]):

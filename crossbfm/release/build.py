@@ -211,7 +211,7 @@ def build_release(
         (tmp / CONFIG_FILE).write_text(params_to_toml({stage: pipeline.params[stage] for stage in entries}))
         frames, npz_frames = _export_motions(entries, clips, robots, tmp, params.npz_rate_hz)
         robot_notes = {
-            robot: {**config.fingerprint(), **model_licence(config.mjcf_path, config.menagerie)}
+            robot: {**config.fingerprint(), **model_licence(config.resolved_model_path, config.menagerie)}
             for robot, config in configs.items()
         }
         source = str(entries["ingest"].params.get("source", "synthetic"))

@@ -36,10 +36,10 @@ def source_licence(source: str) -> dict[str, str]:
     return dict(SOURCE_LICENCES.get(source, {"source": source, "licence": "unknown: check the source's terms"}))
 
 
-def model_licence(mjcf_path: Path, menagerie: str | None) -> dict[str, str]:
+def model_licence(model_path: Path, menagerie: str | None) -> dict[str, str]:
     """``{"model", "licence", "licence_file_sha256", "copyright"}`` from the model folder's LICENSE."""
-    note = {"model": f"MuJoCo Menagerie {menagerie}" if menagerie else str(mjcf_path.name)}
-    licence_file = Path(mjcf_path).parent / "LICENSE"
+    note = {"model": f"MuJoCo Menagerie {menagerie}" if menagerie else str(model_path.name)}
+    licence_file = Path(model_path).parent / "LICENSE"
     if not licence_file.is_file():
         return {**note, "licence": "no LICENSE file next to the model: check its source"}
     text = licence_file.read_text(errors="replace")

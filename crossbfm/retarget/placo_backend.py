@@ -1,9 +1,10 @@
 """The placo backend: the same task definition (:mod:`crossbfm.retarget.base`) solved by placo.
 
-placo (pinocchio) reads the robot's MJCF directly. The model handed to it is a kinematic copy
-made with ``mujoco.MjSpec``: geoms, meshes and textures are dropped (IK needs none of them) and
-every IK point becomes a uniquely named site, which pinocchio turns into a frame (a body
-name alone can be ambiguous: T1 has a joint and a body both called ``Waist``). Costs map as
+placo (pinocchio) reads the robot's MJCF or URDF directly. The model handed to it is a kinematic
+copy: geoms, meshes and textures are dropped (IK needs none of them) and every IK point becomes a
+uniquely named frame (a body name alone can be ambiguous: T1 has a joint and a body both called
+``Waist``): a site of the MJCF, made with ``mujoco.MjSpec``, or a link on a fixed joint of the
+URDF (:func:`crossbfm.robots.urdf.kinematic_urdf`). Costs map as
 placo weight = mink cost squared (mink weights the residual, placo its square norm).
 """
 
@@ -17,14 +18,14 @@ import numpy as np
 from crossbfm.errors import CrossBFMError
 from crossbfm.retarget.base import IKSettings
 from crossbfm.robots.model import RobotModel
+from crossbfm.robots.resolve import robot_spec
+from crossbfm.robots.urdf import is_urdf, kinematic_urdf, load_urdf
 from crossbfm.rotations import matrix_to_quat, quat_to_matrix
 
 
 def kinematic_mjcf(robot: RobotModel) -> tuple[str, list[str]]:
     """MJCF text of the robot without geometry, plus the frame name of every IK pair."""
-    import mujoco
-
-    spec = mujoco.MjSpec.from_file(str(robot.config.mjcf_path))
+    spec = robot_spec(robot.config)
     for collection in (spec.geoms, spec.meshes, spec.textures, spec.materials, spec.hfields):
         for element in list(collection):
             spec.delete(element)
@@ -36,6 +37,17 @@ def kinematic_mjcf(robot: RobotModel) -> tuple[str, list[str]]:
     return spec.to_xml(), frames
 
 
+def _kinematic_model(robot: RobotModel) -> tuple[str, str, list[str]]:
+    """(file suffix, text, IK frame names) of the kinematic model placo loads."""
+    config = robot.config
+    if not is_urdf(config.resolved_model_path):
+        return ".xml", *kinematic_mjcf(robot)
+    frames = [f"crossbfm_ik_point_{k}" for k in range(len(config.ik_pairs))]
+    points = [(f, p.point.body, robot.ik_offsets_m[k]) for k, (f, p) in enumerate(zip(frames, config.ik_pairs, strict=True))]
+    urdf = load_urdf(config.resolved_model_path, config.package_folders, config.root_body)
+    return ".urdf", kinematic_urdf(urdf, points), frames
+
+
 class PlacoBackend:
     """Frame-by-frame differential IK with placo's ``KinematicsSolver``."""
 
@@ -43,11 +55,12 @@ class PlacoBackend:
         import placo
 
         self.robot, self.settings, self.dt_s = robot, settings, dt_s
-        xml, frames = kinematic_mjcf(robot)
+        suffix, text, frames = _kinematic_model(robot)
+        flags = placo.Flags.ignore_collisions | (placo.Flags.mjcf if suffix == ".xml" else 0)
         with tempfile.TemporaryDirectory() as folder:
-            path = Path(folder) / f"{robot.name}.xml"
-            path.write_text(xml)
-            self.wrapper = placo.RobotWrapper(str(path), placo.Flags.mjcf | placo.Flags.ignore_collisions)
+            path = Path(folder) / f"{robot.name}{suffix}"
+            path.write_text(text)
+            self.wrapper = placo.RobotWrapper(str(path), flags)
         for name in robot.joint_names:
             self.wrapper.set_velocity_limit(name, robot.config.max_joint_speed_rad_s)
         self.solver = placo.KinematicsSolver(self.wrapper)

@@ -4,7 +4,7 @@ Public API::
 
     from crossbfm.robots import load_robot, available_robots, compile_robot
     config = load_robot("g1")          # RobotConfig (frozen), config.sha256, config.fingerprint()
-    config.mjcf_path                   # resolved MJCF file
+    config.resolved_model_path         # resolved MJCF or URDF file
     model = config.load_model()        # mujoco.MjModel
     robot = compile_robot(config)      # RobotModel: validated indices, limits, standing pose
 """

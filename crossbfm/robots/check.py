@@ -274,7 +274,7 @@ def check_robot(
         config = load_robot(config)
     robot = compile_robot(config)
     reference_config = load_robot(REFERENCE_ROBOT)
-    same = (reference_config.sha256, reference_config.mjcf_path) == (config.sha256, config.mjcf_path)
+    same = (reference_config.sha256, reference_config.resolved_model_path) == (config.sha256, config.resolved_model_path)
     reference = robot if same else compile_robot(reference_config)
     comparison = _Comparison(reference, robot, amplitude_rad)
     slots = {js.slot: js for js in config.joint_slots}

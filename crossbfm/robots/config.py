@@ -1,6 +1,6 @@
 """Robot configs: one declarative TOML file per robot, parsed into frozen dataclasses.
 
-A config names the robot's MuJoCo model (a Menagerie folder and file, or an explicit path), its
+A config names the robot's model (a Menagerie folder and file, or an explicit MJCF or URDF path), its
 root body, its 8 key bodies, its joint -> slot map with signs (:mod:`crossbfm.robots.slots`), its
 standing pose, the human -> robot body pairs the retargeter tracks with their IK weights, and its
 motors (``[actuators]``, :mod:`crossbfm.robots.actuators`).
@@ -78,7 +78,8 @@ class RobotConfig:
         description: One line.
         menagerie: Menagerie folder name (``unitree_g1``) or ``None`` with ``model_path``.
         model_file: MJCF file inside the Menagerie folder (``g1.xml``).
-        model_path: Explicit MJCF path (absolute, or relative to the config file), or ``None``.
+        model_path: Explicit MJCF or URDF (``.urdf``, :mod:`crossbfm.robots.urdf`) path (absolute,
+            or relative to the config file), or ``None``.
         root_body: The floating-base body.
         key_bodies: ``(8,)`` points in :data:`KEY_BODIES` order; ``None`` where the robot has
             no such body (Berkeley Humanoid has no arms).
@@ -93,6 +94,8 @@ class RobotConfig:
             ``pipeline robots check`` reports as approximate instead of failing.
         source: The TOML file read.
         sha256: Hash of the TOML file's bytes (enters content keys).
+        package_dirs: ``[model] package_dirs``: folders (absolute, or relative to the config file)
+            searched for a URDF's ``package://`` meshes before ``$ROS_PACKAGE_PATH``.
     """
 
     name: str
@@ -110,16 +113,22 @@ class RobotConfig:
     source: Path
     sha256: str
     approximate_slots: tuple[tuple[str, str], ...] = ()
+    package_dirs: tuple[str, ...] = ()
 
     @property
-    def mjcf_path(self) -> Path:
-        """The resolved MJCF file (see :func:`crossbfm.robots.resolve.resolve_model`)."""
+    def resolved_model_path(self) -> Path:
+        """The resolved MJCF or URDF file (see :func:`crossbfm.robots.resolve.resolve_model`)."""
         from crossbfm.robots.resolve import resolve_model
 
         return resolve_model(self)
 
+    @property
+    def package_folders(self) -> tuple[Path, ...]:
+        """``package_dirs`` as folders, relative ones against the config file's folder."""
+        return tuple(self.source.parent / folder for folder in self.package_dirs)
+
     def load_model(self):
-        """Compile the MJCF into a ``mujoco.MjModel`` (raises ``InputError`` when unresolvable)."""
+        """Compile the model into a ``mujoco.MjModel`` (raises ``InputError`` when unresolvable)."""
         from crossbfm.robots.resolve import compile_model
 
         return compile_model(self)
@@ -131,7 +140,7 @@ class RobotConfig:
         """Content that determines results: this config's hash and the model files' hashes."""
         from crossbfm.robots.resolve import model_files_sha256
 
-        return {"config_sha256": self.sha256, "model_sha256": model_files_sha256(self.mjcf_path)}
+        return {"config_sha256": self.sha256, "model_sha256": model_files_sha256(self.resolved_model_path, self.package_folders)}
 
     def record(self) -> dict[str, str]:
         """Where this config came from, for a stage to record: name, absolute source path, sha256
@@ -289,6 +298,9 @@ def _parse(data: dict, path: Path, sha256: str) -> RobotConfig:
                 f"{where}: [approximate_slots].{slot} must name a slot of [joints] ({sorted(slots_seen)}) "
                 f"with a reason string, got {reason!r}"
             )
+    package_dirs = model.get("package_dirs", [])
+    if not (isinstance(package_dirs, list) and all(isinstance(folder, str) for folder in package_dirs)):
+        raise ConfigError(f"{where}: [model] package_dirs must be a list of folder paths, got {package_dirs!r}")
     speed = float(data.get("max_joint_speed_rad_s", 20.0))
     if not speed > 0:
         raise ConfigError(f"{where}: max_joint_speed_rad_s must be > 0, got {speed}")
@@ -308,4 +320,5 @@ def _parse(data: dict, path: Path, sha256: str) -> RobotConfig:
         source=path,
         sha256=sha256,
         approximate_slots=tuple(approximate.items()),
+        package_dirs=tuple(package_dirs),
     )

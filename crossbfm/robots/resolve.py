@@ -1,4 +1,5 @@
-"""Find a robot's MJCF file, compile it, and hash the files it is built from.
+"""Find a robot's model file (MJCF, or URDF: :mod:`crossbfm.robots.urdf`), compile it, and hash the
+files it is built from.
 
 Resolution order for a config with a Menagerie name (the first hit wins):
 
@@ -17,10 +18,12 @@ import hashlib
 import importlib.util
 import os
 import re
+from collections.abc import Sequence
 from pathlib import Path
 
 from crossbfm.errors import InputError
 from crossbfm.robots.config import RobotConfig
+from crossbfm.robots.urdf import is_urdf, load_urdf, mesh_files, mujoco_spec
 
 ROBOT_PATH_ENV = "CROSSBFM_ROBOT_PATH"
 _ENVPOOL_MENAGERIE = ("mujoco", "playground", "assets", "mujoco_menagerie")
@@ -54,7 +57,7 @@ def _menagerie_download(config: RobotConfig) -> Path | None:
 
 
 def resolve_model(config: RobotConfig) -> Path:
-    """The MJCF file of ``config``; raises :class:`InputError` listing what was tried."""
+    """The MJCF or URDF file of ``config``; raises :class:`InputError` listing what was tried."""
     if config.model_path is not None:
         path = Path(config.model_path)
         if not path.is_absolute():
@@ -74,25 +77,43 @@ def resolve_model(config: RobotConfig) -> Path:
     )
 
 
-def compile_model(config: RobotConfig):
-    """``mujoco.MjModel`` of the robot alone (no floor)."""
+def robot_spec(config: RobotConfig):
+    """``mujoco.MjSpec`` of the robot alone (no floor): the MJCF as written, or the URDF with a free
+    joint on its root link (:func:`crossbfm.robots.urdf.mujoco_spec`)."""
     import mujoco
 
     path = resolve_model(config)
+    if is_urdf(path):
+        try:
+            return mujoco_spec(load_urdf(path, config.package_folders, config.root_body), path)
+        except InputError as exc:
+            raise InputError(f"robot {config.name!r} ({config.source}): {exc}") from exc
     try:
-        return mujoco.MjModel.from_xml_path(str(path))
+        return mujoco.MjSpec.from_file(str(path))
     except ValueError as exc:
-        raise InputError(f"robot {config.name!r}: MuJoCo cannot compile {path}: {exc}") from exc
+        raise InputError(f"robot {config.name!r}: MuJoCo cannot read {path}: {exc}") from exc
+
+
+def compile_model(config: RobotConfig):
+    """``mujoco.MjModel`` of the robot alone (no floor), compiled from :func:`robot_spec`."""
+    spec = robot_spec(config)
+    try:
+        return spec.compile()
+    except ValueError as exc:
+        raise InputError(f"robot {config.name!r}: MuJoCo cannot compile {resolve_model(config)}: {exc}") from exc
 
 
 _FILE_ATTR = re.compile(rb"""\bfile=["']([^"']+)["']""")
 _DIR_ATTR = re.compile(rb"""\b(meshdir|texturedir|assetdir)=["']([^"']+)["']""")
 
 
-def model_files_sha256(mjcf_path: Path) -> str:
-    """One hash over the MJCF file and every file it references (includes, meshes, textures)."""
+def model_files_sha256(model_path: Path, package_dirs: Sequence[Path] = ()) -> str:
+    """One hash over the model file and every file it references: an MJCF's includes, meshes and
+    textures; a URDF's meshes (``package://`` ones searched in ``package_dirs``, see
+    :func:`crossbfm.robots.urdf.resolve_mesh`)."""
     digest = hashlib.sha256()
-    pending, seen = [Path(mjcf_path).resolve()], set()
+    meshes = mesh_files(load_urdf(model_path, package_dirs)) if is_urdf(model_path) else []
+    pending, seen = [Path(model_path).resolve(), *meshes], set()
     while pending:
         path = pending.pop(0)
         if path in seen or not path.is_file():

@@ -3,7 +3,8 @@
 :func:`robot_entity_cfg` turns any robot config (``crossbfm/robots/configs/``) into an
 ``mjlab.entity.EntityCfg``: one ``BuiltinPositionActuatorCfg`` per ``[actuators]`` group (gains
 derived in :mod:`crossbfm.robots.actuators`), the config's standing pose as the initial state, and a
-``spec_fn`` (:func:`mjlab_spec`) that loads the resolved MJCF and edits it for mjlab:
+``spec_fn`` (:func:`mjlab_spec`) that loads the resolved MJCF (or URDF, with its free joint) and
+edits it for mjlab:
 
 - the MJCF's own actuators, keyframes, world-body geoms (floors) and world-body lights are deleted
   (mjlab adds its actuators, initial-state keyframe, terrain and lights);
@@ -23,7 +24,6 @@ from __future__ import annotations
 
 import functools
 import re
-from pathlib import Path
 
 import mujoco
 from mjlab.actuator import BuiltinPositionActuatorCfg
@@ -34,6 +34,7 @@ from crossbfm.errors import ConfigError, InputError
 from crossbfm.robots.actuators import ActuatorSpec
 from crossbfm.robots.config import RobotConfig
 from crossbfm.robots.model import RobotModel, compile_robot
+from crossbfm.robots.resolve import robot_spec
 
 IMU_LIN_VEL_SENSOR = "imu_lin_vel"
 IMU_ANG_VEL_SENSOR = "imu_ang_vel"
@@ -71,7 +72,7 @@ def robot_entity_cfg(config: RobotConfig | RobotModel) -> EntityCfg:
     )
     return EntityCfg(
         init_state=init_state,
-        spec_fn=functools.partial(_edited_spec, model.config.mjcf_path, model.config.root_body),
+        spec_fn=functools.partial(_edited_spec, model.config),
         articulation=EntityArticulationInfoCfg(
             actuators=actuators, soft_joint_pos_limit_factor=SOFT_JOINT_POS_LIMIT_FACTOR
         ),
@@ -102,12 +103,13 @@ def foot_geom_names(config: RobotConfig | RobotModel) -> tuple[str, ...]:
 
 
 def mjlab_spec(config: RobotConfig) -> mujoco.MjSpec:
-    """The robot's resolved MJCF, edited for mjlab (what the entity's ``spec_fn`` returns)."""
-    return _edited_spec(config.mjcf_path, config.root_body)
+    """The robot's model (:func:`crossbfm.robots.resolve.robot_spec`: its MJCF, or its URDF with a free
+    joint), edited for mjlab (what the entity's ``spec_fn`` returns)."""
+    return _edited_spec(config)
 
 
-def _edited_spec(mjcf_path: Path, root_body: str) -> mujoco.MjSpec:
-    spec = mujoco.MjSpec.from_file(str(mjcf_path))
+def _edited_spec(config: RobotConfig) -> mujoco.MjSpec:
+    spec = robot_spec(config)
     for element in [*spec.actuators, *spec.keys, *spec.worldbody.geoms, *spec.worldbody.lights]:
         spec.delete(element)
     for joint in spec.joints:
@@ -121,7 +123,7 @@ def _edited_spec(mjcf_path: Path, root_body: str) -> mujoco.MjSpec:
                 geom.name = f"{body.name}_geom{i}"
             if geom.group == _COLLISION_GROUP and geom.contype == 0 and geom.conaffinity == 0:
                 geom.conaffinity = 1
-    _add_imu(spec, root_body)
+    _add_imu(spec, config.root_body)
     return spec
 
 
