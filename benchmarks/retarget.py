@@ -26,7 +26,6 @@ import time
 from pathlib import Path
 
 import mink
-import mujoco
 import numpy as np
 
 from crossbfm.datasets.bvh import load_bvh

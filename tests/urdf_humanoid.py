@@ -53,14 +53,54 @@ def _side(side: str, s: float) -> list[Link]:
     rows = [
         ("hip_pitch", "pelvis", (0, 0.064, -0.103), "y", (-2.53, 2.88), '<sphere radius="0.04"/>', (0, 0, 0)),
         ("hip_roll", "hip_pitch", (0, 0.052, -0.03), "x", (-0.52, 2.97), '<sphere radius="0.04"/>', (0, 0, 0)),
-        ("hip_yaw", "hip_roll", (0, 0, -0.12), "z", (-2.76, 2.76), '<cylinder radius="0.045" length="0.16"/>', (0, 0, -0.1)),
-        ("knee", "hip_yaw", (0, 0, -0.19), "y", (-0.09, 2.88), '<cylinder radius="0.04" length="0.26"/>', (0, 0, -0.15)),
+        (
+            "hip_yaw",
+            "hip_roll",
+            (0, 0, -0.12),
+            "z",
+            (-2.76, 2.76),
+            '<cylinder radius="0.045" length="0.16"/>',
+            (0, 0, -0.1),
+        ),
+        (
+            "knee",
+            "hip_yaw",
+            (0, 0, -0.19),
+            "y",
+            (-0.09, 2.88),
+            '<cylinder radius="0.04" length="0.26"/>',
+            (0, 0, -0.15),
+        ),
         ("ankle_pitch", "knee", (0, 0, -0.3), "y", (-0.87, 0.52), '<sphere radius="0.02"/>', (0, 0, 0)),
-        ("ankle_roll", "ankle_pitch", (0, 0, -0.02), "x", (-0.26, 0.26), '<box size="0.2 0.08 0.03"/>', (0.03, 0, -0.02)),
+        (
+            "ankle_roll",
+            "ankle_pitch",
+            (0, 0, -0.02),
+            "x",
+            (-0.26, 0.26),
+            '<box size="0.2 0.08 0.03"/>',
+            (0.03, 0, -0.02),
+        ),
         ("shoulder_pitch", "torso_link", (0, 0.1, 0.25), "y", (-3.09, 2.67), '<sphere radius="0.04"/>', (0, 0, 0)),
         ("shoulder_roll", "shoulder_pitch", (0, 0.04, 0), "x", (-1.59, 2.25), '<sphere radius="0.035"/>', (0, 0, 0)),
-        ("shoulder_yaw", "shoulder_roll", (0, 0.006, -0.1), "z", (-2.62, 2.62), '<cylinder radius="0.03" length="0.1"/>', (0, 0, -0.02)),
-        ("elbow", "shoulder_yaw", (0.016, 0, -0.08), "y", (-1.05, 2.09), '<cylinder radius="0.025" length="0.08"/>', (0.05, 0, 0)),
+        (
+            "shoulder_yaw",
+            "shoulder_roll",
+            (0, 0.006, -0.1),
+            "z",
+            (-2.62, 2.62),
+            '<cylinder radius="0.03" length="0.1"/>',
+            (0, 0, -0.02),
+        ),
+        (
+            "elbow",
+            "shoulder_yaw",
+            (0.016, 0, -0.08),
+            "y",
+            (-1.05, 2.09),
+            '<cylinder radius="0.025" length="0.08"/>',
+            (0.05, 0, 0),
+        ),
         ("wrist_roll", "elbow", (0.1, 0, -0.01), "x", (-1.97, 1.97), '<sphere radius="0.02"/>', (0, 0, 0)),
         ("wrist_pitch", "wrist_roll", (0.04, 0, 0), "y", (-1.61, 1.61), '<sphere radius="0.02"/>', (0, 0, 0)),
         ("wrist_yaw", "wrist_pitch", (0.046, 0, 0), "z", (-1.61, 1.61), '<box size="0.08 0.02 0.06"/>', (0.04, 0, 0)),
@@ -70,8 +110,17 @@ def _side(side: str, s: float) -> list[Link]:
         collides = name in ("hip_yaw", "knee", "ankle_roll", "shoulder_yaw", "elbow", "wrist_yaw")
         parent_link = parent if parent in ("pelvis", "torso_link") else f"{side}_{parent}_link"
         links.append(
-            Link(f"{side}_{name}_link", parent_link, f"{side}_{name}_joint", (x, s * y, z), axis,
-                 *mirrored(lower, upper, axis), geometry, geom_xyz, collides)
+            Link(
+                f"{side}_{name}_link",
+                parent_link,
+                f"{side}_{name}_joint",
+                (x, s * y, z),
+                axis,
+                *mirrored(lower, upper, axis),
+                geometry,
+                geom_xyz,
+                collides,
+            )
         )
     return links
 
@@ -79,9 +128,39 @@ def _side(side: str, s: float) -> list[Link]:
 LINKS: tuple[Link, ...] = (
     *_side("left", 1.0),
     *_side("right", -1.0),
-    Link("waist_yaw_link", "pelvis", "waist_yaw_joint", (0, 0, 0), "z", -2.62, 2.62, '<sphere radius="0.03"/>', collides=False),
-    Link("waist_roll_link", "waist_yaw_link", "waist_roll_joint", (0, 0, 0.044), "x", -0.52, 0.52, '<sphere radius="0.03"/>', collides=False),
-    Link("torso_link", "waist_roll_link", "waist_pitch_joint", (0, 0, 0), "y", -0.52, 0.52, '<box size="0.14 0.2 0.3"/>', (0, 0, 0.17)),
+    Link(
+        "waist_yaw_link",
+        "pelvis",
+        "waist_yaw_joint",
+        (0, 0, 0),
+        "z",
+        -2.62,
+        2.62,
+        '<sphere radius="0.03"/>',
+        collides=False,
+    ),
+    Link(
+        "waist_roll_link",
+        "waist_yaw_link",
+        "waist_roll_joint",
+        (0, 0, 0.044),
+        "x",
+        -0.52,
+        0.52,
+        '<sphere radius="0.03"/>',
+        collides=False,
+    ),
+    Link(
+        "torso_link",
+        "waist_roll_link",
+        "waist_pitch_joint",
+        (0, 0, 0),
+        "y",
+        -0.52,
+        0.52,
+        '<box size="0.14 0.2 0.3"/>',
+        (0, 0, 0.17),
+    ),
 )
 
 
@@ -113,7 +192,9 @@ def urdf_text(mesh_filename: str = f"package://{PACKAGE}/{MESH}", joint_limit: b
         limit = f'<limit lower="{link.lower}" upper="{link.upper}" effort="50" velocity="20"/>'
         if not joint_limit and link.joint == "left_knee_joint":
             limit = ""
-        parts.append(f'<link name="{link.name}">{_inertial(1.0)}{_geom(link.geometry, link.geom_xyz, link.collides)}</link>')
+        parts.append(
+            f'<link name="{link.name}">{_inertial(1.0)}{_geom(link.geometry, link.geom_xyz, link.collides)}</link>'
+        )
         parts.append(
             f'<joint name="{link.joint}" type="revolute"><parent link="{link.parent}"/><child link="{link.name}"/>'
             f'<origin xyz="{link.xyz[0]} {link.xyz[1]} {link.xyz[2]}" rpy="0 0 0"/><axis xyz="{_AXES[link.axis]}"/>{limit}</joint>'

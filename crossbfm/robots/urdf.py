@@ -89,8 +89,6 @@ def load_urdf(urdf_path: Path, package_dirs: Sequence[Path] = (), root_link: str
         urdf = yourdfpy.URDF.load(str(urdf_path), build_scene_graph=False, load_meshes=False)
     except (OSError, etree.XMLSyntaxError, ValueError) as exc:
         raise InputError(f"URDF {urdf_path}: cannot be parsed: {exc}") from exc
-    if not urdf.validate(validation_fn=lambda errors: not errors):
-        raise InputError(f"URDF {urdf_path}: invalid: " + "; ".join(str(e) for e in urdf.errors))
     for joint in urdf.robot.joints:
         at = f"URDF {urdf_path}: joint {joint.name!r}"
         if joint.type not in SUPPORTED_JOINTS:
@@ -98,8 +96,17 @@ def load_urdf(urdf_path: Path, package_dirs: Sequence[Path] = (), root_link: str
                 f"{at} is {joint.type}; supported joint types: {list(SUPPORTED_JOINTS)} (a continuous joint "
                 f"needs type revolute with <limit lower upper>; the floating base is added on the root link)"
             )
-        if joint.type != "fixed" and not (joint.limit.lower < joint.limit.upper):
-            raise InputError(f"{at}: <limit> lower {joint.limit.lower} must be below upper {joint.limit.upper}")
+        if joint.type == "fixed":
+            continue
+        limit = joint.limit
+        if limit is None or limit.lower is None or limit.upper is None:
+            raise InputError(
+                f"{at} ({joint.type}) has no <limit lower=... upper=...>; every moving joint needs its range"
+            )
+        if not limit.lower < limit.upper:
+            raise InputError(f"{at}: <limit> lower {limit.lower} must be below upper {limit.upper}")
+    if not urdf.validate(validation_fn=lambda errors: not errors):
+        raise InputError(f"URDF {urdf_path}: invalid: " + "; ".join(str(e) for e in urdf.errors))
     for link in urdf.robot.links:
         for kind, elements in (("visual", link.visuals), ("collision", link.collisions)):
             for i, element in enumerate(elements):
@@ -169,5 +176,7 @@ def kinematic_urdf(urdf, points: Sequence[tuple[str, str, np.ndarray]]) -> str:
         origin = np.eye(4)
         origin[:3, 3] = offset_m
         robot.links.append(yourdfpy.Link(name=name))
-        robot.joints.append(yourdfpy.Joint(name=f"{name}_joint", type="fixed", parent=parent, child=name, origin=origin))
+        robot.joints.append(
+            yourdfpy.Joint(name=f"{name}_joint", type="fixed", parent=parent, child=name, origin=origin)
+        )
     return yourdfpy.URDF(robot, build_scene_graph=False, load_meshes=False).write_xml_string().decode()
