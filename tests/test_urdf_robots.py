@@ -189,3 +189,17 @@ def test_viewer_logs_its_bodies_and_mesh(humanoid, walk, tmp_path):
     assert len(vertices) == 4  # the OBJ tetrahedron, logged from the package:// mesh
     assert any(e.startswith(f"{root}/left_ankle_roll_link/geom_") for e in chunks)
     assert f"/quality/lowest_point_m/{humanoid.name}" in chunks
+
+
+def test_tracker_entity_builds_from_the_urdf(tmp_path):
+    from mjlab.entity import Entity
+
+    from crossbfm.robots.config import CONFIG_DIR
+    from crossbfm.tracker.entity import IMU_ANG_VEL_SENSOR, IMU_LIN_VEL_SENSOR, robot_entity_cfg
+
+    config = write_humanoid(tmp_path)
+    g1 = (CONFIG_DIR / "g1.toml").read_text()
+    config.write_text(config_text() + g1[g1.index("[actuators]") :])  # G1's motors: the joint names are G1's
+    model = Entity(robot_entity_cfg(load_robot(config))).spec.compile()
+    assert model.nu == 29 and model.joint(0).name == FREE_JOINT
+    assert {model.sensor(i).name for i in range(model.nsensor)} >= {IMU_LIN_VEL_SENSOR, IMU_ANG_VEL_SENSOR}
