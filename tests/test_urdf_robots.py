@@ -191,6 +191,7 @@ def test_viewer_logs_its_bodies_and_mesh(humanoid, walk, tmp_path):
     assert f"/quality/lowest_point_m/{humanoid.name}" in chunks
 
 
+@pytest.mark.slow  # importing mjlab: 45 s on the shared 2 cores
 def test_tracker_entity_builds_from_the_urdf(tmp_path):
     from mjlab.entity import Entity
 
