@@ -46,7 +46,7 @@ def test_model_digest_is_reused_while_files_are_unchanged_and_recomputed_after_a
     cache_file = tmp_path / "file_cache.json"
     computed = []
     hash_files = resolve._hash_model_files
-    monkeypatch.setattr(resolve, "_hash_model_files", lambda path: computed.append(path) or hash_files(path))
+    monkeypatch.setattr(resolve, "_hash_model_files", lambda *args: computed.append(args) or hash_files(*args))
 
     def digest() -> str:
         cache = fingerprint.FileDigestCache(cache_file)  # a fresh process's view of the workspace
