@@ -62,7 +62,7 @@ def context(tmp_path, **params):
 
 
 def test_one_unit_per_variant_reading_only_its_robots(tmp_path):
-    ctx = context(tmp_path, per_robot_hidden=512, leave_one_robot_out=True, data_fractions=(0.5,), widths=(64,))
+    ctx = context(tmp_path, per_robot=True, leave_one_robot_out=True, data_fractions=(0.5,), widths=(64,))
     stage = EncoderStage()
     stage.validate(ctx)
     units = {u.name: u for u in stage.units(ctx)}
@@ -71,6 +71,9 @@ def test_one_unit_per_variant_reading_only_its_robots(tmp_path):
     assert all(n.endswith("__robot_b") for n in units["per_robot__robot_b"].reads["align"])
     assert len(units["unified"].reads["align"]) == 4 * 3 and units["unified"].reads["label"] is None
     assert units["loro__robot_a"].fingerprint["train_robots"] == ["robot_b", "robot_c"]
+    assert units["per_robot__robot_a"].fingerprint["model"]["hidden"] == 512  # the paper's width by default
+    assert units["fraction__0.5"].fingerprint["fraction_budget"] == "steps"
+    assert units["unified"].fingerprint["fraction_budget"] is None
 
 
 def test_bad_parameters_are_refused_before_work(tmp_path):
@@ -97,7 +100,11 @@ def test_corpus_is_read_from_the_upstream_files(tmp_path):
 
 
 def test_run_unit_and_finalize(tmp_path):
-    ctx = context(tmp_path, hidden=32, heads=4, epochs=3, batch_windows=4, validate_every_epochs=2, device="cpu")
+    robots = ("robot_a", "robot_b")
+    ctx = context(
+        tmp_path, hidden=32, heads=4, epochs=3, batch_windows=4, validate_every_epochs=2, device="cpu", threads=1, robots=robots,
+        per_robot=True, per_robot_hidden=32, leave_one_robot_out=True, data_fractions=(0.5,),
+    )  # fmt: skip
     write_upstream(ctx)
     stage = EncoderStage()
     records = {}
@@ -106,17 +113,39 @@ def test_run_unit_and_finalize(tmp_path):
         out.mkdir(parents=True)
         metrics = stage.run_unit(dataclasses.replace(ctx, scratch_dir=tmp_path / "scratch" / unit.name), unit, out)
         json.dumps(metrics, allow_nan=False)  # manifest-ready
-        assert (out / "encoder.safetensors").is_file() and metrics["epochs"] == 3
-        records[unit.name] = UnitRecord(unit.name, "k", metrics, (), 0.0)
+        assert (out / "encoder.safetensors").is_file() and metrics["optimizer_steps"] > 0
+        records[unit.name] = UnitRecord(unit.name, "k", metrics, (), 0.0, out)
     assert not any(p.is_file() for p in (tmp_path / "scratch").rglob("*"))  # checkpoints cleaned up
-    final = tmp_path / "final"
-    final.mkdir()
-    summary = stage.finalize(ctx, records, final)
-    assert set(summary["alignment"]) == set(CORPUS.robots) and len(summary["agreement_random"]) == 3
+    assert records["fraction__0.5"].metrics["optimizer_steps"] == records["unified"].metrics["optimizer_steps"]
+    assert records["fraction__0.5"].metrics["epochs"] > records["unified"].metrics["epochs"] == 3
+    finals = [tmp_path / "final", tmp_path / "again"]
+    for final in finals:
+        final.mkdir()
+        summary = stage.finalize(ctx, records, final)
+    for name in ("variants.json", "variants.md"):  # computed from the stored units, reproducibly
+        assert (finals[0] / name).read_bytes() == (finals[1] / name).read_bytes()
+    assert set(summary["alignment"]) == set(robots) and len(summary["agreement_random"]) == 1
     assert set(summary["variants"]["unified"]) == set(encoder_stage.SUMMARY_KEYS)
-    table = (final / "variants.md").read_text().splitlines()
-    assert table[0].startswith("| variant |") and table[2].startswith("| unified | robot_a,robot_b,robot_c | 32 |")
-    assert json.loads((final / "variants.json").read_text())["unified"]["hidden"] == 32
+    assert set(summary["per_robot_cross_agreement"]) == {"robot_a|robot_b"}
+    assert summary["held_out"]["loro__robot_a"]["nearest_training_robot"] == "robot_b"
+    text = (finals[0] / "variants.md").read_text()
+    table = text.splitlines()
+    assert table[2].startswith("| variant |") and table[4].startswith("| unified | robot_a,robot_b | 32 |")
+    assert "| per_robot__robot_b | robot_b | yes |" in text and "| loro__robot_a | robot_a | no |" in text
+    assert "## Per-robot encoders: cross-encoder agreement" in text and "| loro__robot_a | robot_a |" in text
+    written = json.loads((finals[0] / "variants.json").read_text())
+    assert written["variants"]["unified"]["hidden"] == 32
+    held = written["held_out"]["loro__robot_a"]
+    unified_a = records["unified"].metrics["alignment"]["robot_a"]
+    assert held["held_out_alignment"] == records["loro__robot_a"].metrics["alignment"]["robot_a"]
+    assert held["retained"] == pytest.approx(held["held_out_alignment"] / unified_a)
+    cross = written["per_robot_cross_encoder"]
+    assert cross["alignment"] == {
+        r: pytest.approx(records[f"per_robot__{r}"].metrics["alignment"][r], rel=1e-9) for r in robots
+    }
+    records["per_robot__robot_a"] = dataclasses.replace(records["per_robot__robot_a"], folder=None)
+    with pytest.raises(InputError, match="per_robot__robot_a.*encoder.safetensors not found"):
+        stage.finalize(ctx, records, finals[0])
 
 
 def test_variant_switches_are_unit_scoped_params():

@@ -6,19 +6,27 @@ Files written to ``out_dir``:
 * ``curves.mcap``: the training curve (:func:`write_curves`): channel ``/encoder/train`` (epoch,
   train loss) and ``/encoder/validation`` (epoch, validation loss, alignment per robot in the
   order of the channel's ``robots`` metadata); log time = epoch x 1 s;
-* ``metrics.json``: the final alignment / agreement tables and their random-latent baselines.
+* ``metrics.json``: the final alignment / agreement tables and their random-latent baselines,
+  the optimizer steps taken and the windows per epoch.
+
+A data-scaling variant with ``fraction_budget="steps"`` trains to the step count the full corpus
+gets in ``config.epochs`` epochs (:func:`step_budget`): more epochs over its fewer windows, the
+last one cut at the budget.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from crossbfm.datasets.mcap_io import Field, McapWriter, MessageType
 from crossbfm.encoder.checkpoint import save_encoder
-from crossbfm.encoder.dataset import EncoderCorpus
+from crossbfm.encoder.dataset import ClipSpan, EncoderCorpus, MultiRobotWindowDataset
 from crossbfm.encoder.metrics import evaluate_encoder, summarise
 from crossbfm.encoder.model import parameter_count
 from crossbfm.encoder.train import CHECKPOINT_NAME, TrainConfig, train_encoder
@@ -78,6 +86,24 @@ def write_json(value: Any, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def step_budget(
+    corpus: EncoderCorpus, spans: Sequence[ClipSpan], robots: Sequence[str], config: TrainConfig
+) -> TrainConfig:
+    """``config`` set to train on ``spans`` for as many optimizer steps as the full corpus gets.
+
+    The full corpus takes ``epochs x ceil(windows / batch_windows)`` steps (window counts do not
+    change between epochs); the subset runs ``ceil(steps / its steps per epoch)`` epochs with
+    ``max_steps`` cutting the last one.
+    """
+
+    def steps_per_epoch(of: Sequence[ClipSpan]) -> int:
+        windows = len(MultiRobotWindowDataset(corpus, robots, of, window_frames=config.window_frames, seed=config.seed))
+        return math.ceil(windows / config.batch_windows)
+
+    steps = config.epochs * steps_per_epoch(corpus.full_spans())
+    return dataclasses.replace(config, epochs=math.ceil(steps / steps_per_epoch(spans)), max_steps=steps)
+
+
 def run_variant(
     corpus: EncoderCorpus,
     spec: VariantSpec,
@@ -95,6 +121,8 @@ def run_variant(
     spans = None
     if spec.data_fraction is not None:
         spans = scaling_spans(corpus, spec.data_fraction, fps_hz=fps_hz, seed=config.seed)
+        if spec.fraction_budget == "steps":
+            config = step_budget(corpus, spans, spec.train_robots, config)
     result = train_encoder(
         corpus,
         spec.model,
@@ -128,6 +156,9 @@ def run_variant(
         "epochs": config.epochs,
         "context_frames": config.context_frames,
         "windows_per_epoch": result.windows_per_epoch,
+        "optimizer_steps": result.optimizer_steps,
+        "data_fraction": spec.data_fraction,
+        "fraction_budget": spec.fraction_budget,
         "train_frames": train_frames,
         "train_loss": result.history[-1]["train_loss"],
         **tables,

@@ -10,6 +10,7 @@ So a run resumed from the checkpoint written after epoch ``k`` repeats the unint
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
@@ -43,6 +44,9 @@ class TrainConfig:
     context_frames: int = 64
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = "auto"
+    max_steps: int | None = None
+    """Stop after this many optimizer steps, within the last epoch (``None``: every batch of every
+    epoch). Data scaling uses it to train a subset to the full corpus's step count."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -54,6 +58,8 @@ class TrainConfig:
         ):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"encoder training {name}={getattr(self, name)} must be positive")
+        if self.max_steps is not None and self.max_steps <= 0:
+            raise ConfigError(f"encoder training max_steps={self.max_steps} must be positive")
 
     def to_json(self) -> str:
         """What a checkpoint must match to be resumed. Left out: ``epochs`` (the learning rate is
@@ -76,6 +82,8 @@ class TrainResult:
     """One record per epoch: ``epoch``, ``train_loss`` and, on validation epochs, ``validation``."""
     resumed_from_epoch: int
     windows_per_epoch: int
+    optimizer_steps: int
+    """AdamW steps taken in all, read from the optimizer's state (resumed runs included)."""
 
 
 def cosine_loss(predicted: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -159,7 +167,10 @@ def train_encoder(
         first_epoch, history = load_training_state(checkpoint, model, optimizer, configs=configs)
     with _epoch_progress(progress, config.epochs, first_epoch) as advance:
         for epoch in range(first_epoch, config.epochs):
-            loss = train_epoch(model, optimizer, dataset.batches(epoch, config.batch_windows), config, device)
+            batches = dataset.batches(epoch, config.batch_windows)
+            if config.max_steps is not None:  # the step budget may end inside an epoch
+                batches = itertools.islice(batches, max(0, config.max_steps - optimizer_steps(optimizer)))
+            loss = train_epoch(model, optimizer, batches, config, device)
             record: dict[str, Any] = {"epoch": epoch + 1, "train_loss": loss}
             if (epoch + 1) % config.validate_every_epochs == 0 or epoch + 1 == config.epochs:
                 record["validation"] = _validate(model, corpus, eval_robots, config)
@@ -168,7 +179,13 @@ def train_encoder(
             advance(loss)
             if on_epoch_end is not None:
                 on_epoch_end(record)
-    return TrainResult(model.eval(), history, first_epoch, len(dataset))
+    return TrainResult(model.eval(), history, first_epoch, len(dataset), optimizer_steps(optimizer))
+
+
+def optimizer_steps(optimizer: torch.optim.Optimizer) -> int:
+    """Steps an AdamW-style optimizer has taken (its per-parameter ``step`` count; 0 before the first)."""
+    states = [s for s in optimizer.state.values() if "step" in s]
+    return int(states[0]["step"]) if states else 0
 
 
 def _validate(

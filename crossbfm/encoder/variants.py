@@ -7,7 +7,9 @@ are used. :func:`plan_variants` expands the stage's switches into specs with sta
 * ``per_robot__<robot>``: a separate, wider encoder (H = 512 in the paper) per robot;
 * ``loro__<robot>``: leave one robot out, trained on the other R - 1, scored on all R;
 * ``fraction__<f>``: data scaling, K non-overlapping 1.5-3 s segments per training clip adding
-  up to the fraction f of its frames (every clip represented), see :func:`scaling_spans`;
+  up to the fraction f of its frames (every clip represented), see :func:`scaling_spans`; trained
+  to the full corpus's number of optimizer steps (``fraction_budget="steps"``, so the comparison
+  is about data, not budget) or for the same epochs over fewer windows (``"epochs"``);
 * ``width__<H>``: trunk-width sweep;
 * ``bidirectional``: the unified encoder without the causal mask.
 """
@@ -17,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -24,6 +27,8 @@ from crossbfm.encoder.dataset import ClipSpan, EncoderCorpus
 from crossbfm.encoder.model import EncoderConfig
 from crossbfm.errors import ConfigError
 from crossbfm.pipeline.stage import unit_name
+
+FractionBudget = Literal["steps", "epochs"]
 
 
 @dataclass(frozen=True)
@@ -34,6 +39,9 @@ class VariantSpec:
     model: EncoderConfig
     data_fraction: float | None = None
     """``None``: every training frame; else the data-scaling fraction."""
+    fraction_budget: FractionBudget | None = None
+    """Data scaling only: ``"steps"`` trains as many optimizer steps as the full corpus gets,
+    ``"epochs"`` the same epochs over the subset's fewer windows."""
 
 
 def plan_variants(
@@ -46,6 +54,7 @@ def plan_variants(
     data_fractions: Sequence[float] = (),
     widths: Sequence[int] = (),
     bidirectional: bool = False,
+    fraction_budget: FractionBudget = "steps",
 ) -> list[VariantSpec]:
     """Specs in a fixed order; ``per_robot_hidden=None`` skips the per-robot encoders."""
     robots = tuple(sorted(robots))
@@ -60,7 +69,8 @@ def plan_variants(
     for fraction in data_fractions:
         if not 0.0 < fraction <= 1.0:
             raise ConfigError(f"data fraction {fraction} must lie in (0, 1]")
-        specs.append(VariantSpec(unit_name("fraction", f"{fraction:g}"), robots, robots, base, fraction))
+        name = unit_name("fraction", f"{fraction:g}")
+        specs.append(VariantSpec(name, robots, robots, base, fraction, fraction_budget))
     specs += [
         VariantSpec(unit_name("width", str(w)), robots, robots, dataclasses.replace(base, hidden=w)) for w in widths
     ]

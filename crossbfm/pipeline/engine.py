@@ -326,7 +326,7 @@ class Pipeline:
             raise StageFailedError(f"stage {name!r} produced duplicate unit names")
         keyed = [(spec, self.unit_key(name, spec, ctx.inputs, shared_key)) for spec in specs]
         records = self._ensure_units(name, stage_cls, ctx, keyed, forced, executor, reporter, built, reused)
-        unit_records = {r["name"]: _unit_record(r) for r in records}
+        unit_records = {r["name"]: _unit_record(r, self._unit_home(name, r["key"], forced)) for r in records}
         entry_dir = self.store.entry_dir(name, key)
         tmp_dir = self.store.new_tmp_dir(f"stage-{name}")
         finalize_start = time.perf_counter()
@@ -486,13 +486,14 @@ def explain_change(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
     return reasons or ["built with different components"]
 
 
-def _unit_record(record: Mapping[str, Any]) -> UnitRecord:
+def _unit_record(record: Mapping[str, Any], folder: Path) -> UnitRecord:
     return UnitRecord(
         name=record["name"],
         key=record["key"],
         metrics=record["metrics"],
         outputs=tuple(record["outputs"]),
         seconds=record["run"]["seconds"],
+        folder=folder,
     )
 
 

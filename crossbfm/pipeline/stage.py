@@ -86,6 +86,8 @@ class UnitRecord:
     metrics: Mapping[str, JSONValue]
     outputs: tuple[Mapping[str, JSONValue], ...]  # {"path", "sha256", "bytes"}
     seconds: float
+    folder: Path | None = None
+    """The unit's published files (set by the engine for :meth:`Stage.finalize`)."""
 
 
 @dataclass(frozen=True)

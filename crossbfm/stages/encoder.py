@@ -5,7 +5,11 @@ Inputs: the ingest split (``catalog.json``), every robot's canonical 163-d frame
 (``unified``, ``per_robot__<robot>``, ``loro__<robot>``, ``fraction__<f>``, ``width__<H>``,
 ``bidirectional``; see :mod:`crossbfm.encoder.variants`), so the engine caches each one and adding a
 variant trains only that one. Each unit writes ``encoder.safetensors``, ``curves.mcap`` and
-``metrics.json``; ``finalize`` writes ``variants.json`` and ``variants.md`` (one row per variant).
+``metrics.json``; ``finalize`` writes ``variants.json`` and ``variants.md``: one row per variant,
+one per variant and robot (with the random-latent baseline), and the columns that compare variants,
+computed from the stored units and the corpus (:mod:`crossbfm.encoder.ablations`), never by
+retraining: per-robot encoders' cross-encoder agreement beside the unified agreement, each
+leave-one-robot-out variant's held-out robot on its own, and data scaling with its step budget.
 
 Budget: the embedded default trains ``epochs=20`` (a few CPU minutes on the default corpus);
 the paper's budget is ``epochs=400`` (``--set encoder.epochs=400``, best on a GPU).
@@ -40,11 +44,13 @@ if TYPE_CHECKING:
 VARIANT_PARAMS = (
     "robots",
     "unified",
+    "per_robot",
     "per_robot_hidden",
     "leave_one_robot_out",
     "data_fractions",
     "widths",
     "bidirectional",
+    "fraction_budget",
 )
 TABLE_KEYS = ("alignment", "agreement", "alignment_random", "agreement_random")
 SUMMARY_KEYS = tuple(f"{k}_mean" for k in TABLE_KEYS)
@@ -72,10 +78,15 @@ class EncoderParams(Params):
     robots: tuple[str, ...] = ()
     """Robots to use (empty: every robot of the align stage)."""
     unified: bool = True
-    per_robot_hidden: int | None = None
-    """Width of the per-robot encoders (paper: 512); ``None`` skips them."""
+    per_robot: bool = False
+    """Train one encoder per robot (on that robot alone) as well."""
+    per_robot_hidden: int = 512
+    """Width of the per-robot encoders: the paper's 512."""
     leave_one_robot_out: bool = False
     data_fractions: tuple[float, ...] = ()
+    fraction_budget: Literal["steps", "epochs"] = "steps"
+    """Data scaling: train each fraction to the full corpus's optimizer steps (``"steps"``) or
+    for the same epochs over its fewer windows (``"epochs"``, which also cuts the budget)."""
     widths: tuple[int, ...] = ()
     bidirectional: bool = False
 
@@ -125,26 +136,22 @@ class EncoderStage(Stage):
             )
 
     def finalize(self, ctx: StageContext, units: Mapping[str, UnitRecord], out_dir: Path) -> Mapping[str, object]:
+        from crossbfm.encoder.ablations import variants_markdown
         from crossbfm.encoder.run import write_json
 
         rows = {name: dict(record.metrics) for name, record in units.items()}
-        write_json(rows, out_dir / "variants.json")
-        header = "| variant | robots | H | causal | " + " | ".join(SUMMARY_KEYS) + " |"
-        lines = [header, "|" + "---|" * (4 + len(SUMMARY_KEYS))]
-        for name, m in rows.items():
-            cells = [f"{m[k]:.4f}" if k in m else "" for k in SUMMARY_KEYS]
-            lines.append(
-                f"| {name} | {','.join(m['train_robots'])} | {m['hidden']} | {m['causal']} | "
-                + " | ".join(cells)
-                + " |"
-            )
-        (out_dir / "variants.md").write_text("\n".join(lines) + "\n")
+        comparisons = variant_comparisons(ctx, units)
+        write_json({"variants": rows, **comparisons}, out_dir / "variants.json")
+        (out_dir / "variants.md").write_text(variants_markdown(rows, comparisons))
         summary = {name: {k: m[k] for k in SUMMARY_KEYS if k in m} for name, m in rows.items()}
         main = rows.get("unified", {})
-        return {
-            "variants": summary,
-            **{k: main[k] for k in TABLE_KEYS if k in main},
-        }
+        metrics: dict[str, object] = {"variants": summary, **{k: main[k] for k in TABLE_KEYS if k in main}}
+        if "per_robot_cross_encoder" in comparisons:
+            metrics["per_robot_cross_agreement"] = comparisons["per_robot_cross_encoder"]["agreement"]
+        if "held_out" in comparisons:
+            kept = ("held_out_robot", "held_out_alignment", "retained", "nearest_training_robot")
+            metrics["held_out"] = {name: {k: c[k] for k in kept} for name, c in comparisons["held_out"].items()}
+        return metrics
 
     def _variants(self, ctx: StageContext) -> list[VariantSpec]:
         from crossbfm.encoder.variants import plan_variants
@@ -161,12 +168,54 @@ class EncoderStage(Stage):
             p.robots or available,
             model,
             unified=p.unified,
-            per_robot_hidden=p.per_robot_hidden,
+            per_robot_hidden=p.per_robot_hidden if p.per_robot else None,
             leave_one_robot_out=p.leave_one_robot_out,
             data_fractions=p.data_fractions,
             widths=p.widths,
             bidirectional=p.bidirectional,
+            fraction_budget=p.fraction_budget,
         )
+
+
+def variant_comparisons(ctx: StageContext, units: Mapping[str, UnitRecord]) -> dict[str, object]:
+    """The columns that compare variants, from the units' stored metrics and encoders and the corpus.
+
+    ``per_robot_cross_encoder``: with two or more per-robot variants, their cross-encoder tables
+    (:func:`crossbfm.encoder.ablations.cross_encoder_tables`); ``held_out``: per leave-one-robot-out
+    variant, :func:`crossbfm.encoder.ablations.held_out_columns`. Absent where those variants are.
+    """
+    from crossbfm.determinism import DeterministicTorch
+    from crossbfm.encoder.ablations import cross_encoder_tables, held_out_columns, robot_morphology
+    from crossbfm.encoder.checkpoint import load_encoder
+
+    p: EncoderParams = ctx.params
+    rows = {name: record.metrics for name, record in units.items()}
+    per_robot = {rows[n]["train_robots"][0]: units[n] for n in rows if n.startswith("per_robot__")}
+    held_out = [n for n in rows if "held_out_robots" in rows[n] and len(rows[n]["held_out_robots"]) == 1]
+    if len(per_robot) < 2:
+        per_robot = {}
+    robots = sorted(set(per_robot) | {r for n in held_out for r in rows[n]["eval_robots"]})
+    if not robots:
+        return {}
+    corpus, _ = load_corpus(ctx, robots)
+    comparisons: dict[str, object] = {}
+    if per_robot and corpus.validation_clips:
+        models = {robot: load_encoder(_own_file(record, "encoder.safetensors")) for robot, record in per_robot.items()}
+        with DeterministicTorch(p.threads):
+            comparisons["per_robot_cross_encoder"] = cross_encoder_tables(
+                models, corpus, context_frames=p.context_frames, seed=p.seed
+            )
+    if held_out:
+        morphologies = {r: robot_morphology([corpus.features[r][c] for c in corpus.train_clips]) for r in robots}
+        comparisons["held_out"] = {n: held_out_columns(rows[n], rows.get("unified"), morphologies) for n in held_out}
+    return comparisons
+
+
+def _own_file(record: UnitRecord, filename: str) -> Path:
+    """``filename`` among the files a unit of this stage published."""
+    if record.folder is None or not (record.folder / filename).is_file():
+        raise InputError(f"encoder variant {record.name!r}: {filename} not found in its unit folder {record.folder}")
+    return record.folder / filename
 
 
 def encoder_configs(p: EncoderParams) -> tuple[EncoderConfig, TrainConfig]:
@@ -206,6 +255,7 @@ def variant_fingerprint(variant: VariantSpec) -> dict[str, object]:
         "eval_robots": list(variant.eval_robots),
         "model": json.loads(variant.model.to_json()),
         "data_fraction": variant.data_fraction,
+        "fraction_budget": variant.fraction_budget,
     }
 
 
