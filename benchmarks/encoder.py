@@ -60,13 +60,14 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def training_step_s(robots: int, steps: int, device: torch.device) -> float:
+def training_step_s(robots: int, steps: int, device: torch.device, model_config: EncoderConfig | None = None) -> float:
+    """Seconds per optimisation step of 22 windows x ``robots`` robots (default model: H = 256)."""
     config = TrainConfig(device=device.type)
     corpus = synthetic_corpus(
         [f"robot{i}" for i in range(robots)], train_clips=4, validation_clips=0, frames=64 * 22 * (steps + 2) // 2
     )
     torch.manual_seed(0)
-    model = CrossEmbodimentEncoder(EncoderConfig()).to(device)
+    model = CrossEmbodimentEncoder(model_config or EncoderConfig()).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     data = MultiRobotWindowDataset(corpus, corpus.robots, corpus.full_spans(), window_frames=64, seed=0)
     batches = [b for b in data.batches(0, config.batch_windows) if len(b.features) == 22 * robots][: steps + 1]

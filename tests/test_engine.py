@@ -254,8 +254,10 @@ def test_set_values_are_typed_against_the_parameter_annotations():
 
     _, _, fractions = parse_override("encoder.data_fractions=0.25,0.5")
     assert build_params(EncoderParams, {"data_fractions": fractions}, "encoder").data_fractions == (0.25, 0.5)
-    _, _, hidden = parse_override("encoder.per_robot_hidden=none")
-    assert build_params(EncoderParams, {"per_robot_hidden": hidden}, "encoder").per_robot_hidden is None
+    from crossbfm.stages.tracker import TrackerParams
+
+    _, _, envs = parse_override("tracker.num_envs=none")
+    assert build_params(TrackerParams, {"num_envs": envs}, "tracker").num_envs is None
     assert build_params(EncoderParams, {"epochs": 3}, "encoder").epochs == 3
     with pytest.raises(ConfigError, match="encoder.epochs: expected int"):
         build_params(EncoderParams, {"epochs": 2.5}, "encoder")
