@@ -28,5 +28,8 @@ class TotalStage(Stage):
         return {"total": total}
 
     def finalize(self, ctx, units, out_dir):
-        (out_dir / "summary.txt").write_text(f"{ctx.params.label} {units['all'].metrics['total']}\n")
-        return {"total": units["all"].metrics["total"]}
+        # read back from the unit's published file (the engine hands finalize each unit's folder)
+        total = json.loads((units["all"].folder / "total.json").read_text())[ctx.params.label]
+        assert total == units["all"].metrics["total"]
+        (out_dir / "summary.txt").write_text(f"{ctx.params.label} {total}\n")
+        return {"total": total}
