@@ -14,7 +14,8 @@ from crossbfm.retarget.base import IKBackend, IKSettings
 from crossbfm.retarget.ground import GroundSettings, analyse_human_ground, ground_heights_m
 from crossbfm.retarget.metrics import quality_metrics
 from crossbfm.retarget.requirements import check_retargetable
-from crossbfm.retarget.targets import KEY_BODY_HUMAN, build_ik_targets, scaled_joint_positions_w
+from crossbfm.retarget.slip import human_toe_slip_m_s, robot_foot_slip_m_s
+from crossbfm.retarget.targets import KEY_BODY_HUMAN, TargetSettings, build_ik_targets, scaled_joint_positions_w
 from crossbfm.robots.model import RobotModel
 
 BACKENDS = ("mink", "placo")
@@ -62,6 +63,7 @@ def retarget_clip(
     backend: str | IKBackend = "mink",
     settings: IKSettings | None = None,
     ground: GroundSettings | None = None,
+    targets: TargetSettings | None = None,
 ) -> RetargetResult:
     """Retarget ``human`` onto ``robot`` with a backend name (:data:`BACKENDS`) or an
     :class:`IKBackend` instance; an IK failure raises :class:`InputError` with clip and frame."""
@@ -69,6 +71,7 @@ def retarget_clip(
 
     settings = settings or IKSettings()
     ground = ground or GroundSettings()
+    target_settings = targets or TargetSettings()
     where = f"clip {human.clip!r} robot {robot.name!r}"
     check_retargetable(human.skeleton.joint_names, human.num_frames, where)
     started = time.perf_counter()
@@ -78,7 +81,7 @@ def retarget_clip(
         joint = human.skeleton.joint_names[int(np.argmax(~np.all(np.isfinite(human.joint_pos_w[t]), axis=1)))]
         raise InputError(f"{where}: non-finite human joint position at frame {human.start_frame + t} (joint {joint!r})")
     human_ground = analyse_human_ground(human, ground)
-    targets = build_ik_targets(human, robot, human_ground.foot_flat)
+    targets = build_ik_targets(human, robot, human_ground.foot_flat, human_ground.foot_contact, target_settings)
     solver = make_backend(backend, robot, settings, human.dt_s) if isinstance(backend, str) else backend
     root_pair = [p.point.body for p in robot.config.ik_pairs].index(robot.config.root_body)
     solver.reset(initial_qpos(robot, targets.pos_w[0, root_pair], targets.rot_w[0, root_pair]))
@@ -100,6 +103,7 @@ def retarget_clip(
     data = mujoco.MjData(model)
     geom_xpos = np.empty((num_frames, model.ngeom, 3))
     geom_xmat = np.empty((num_frames, model.ngeom, 9))
+    body_xpos = np.empty((num_frames, model.nbody, 3))
     key_pos = np.full((num_frames, 8, 3), np.nan)
     self_contacts = np.empty(num_frames, dtype=np.int64)
     present = robot.key_present
@@ -108,7 +112,7 @@ def retarget_clip(
         mujoco.mj_kinematics(model, data)
         mujoco.mj_collision(model, data)
         self_contacts[t] = data.ncon
-        geom_xpos[t], geom_xmat[t] = data.geom_xpos, data.geom_xmat
+        geom_xpos[t], geom_xmat[t], body_xpos[t] = data.geom_xpos, data.geom_xmat, data.xpos
         key_pos[t, present] = robot.point_positions_w(data, robot.key_body_ids[present], robot.key_offsets_m[present])
     lowest_before = robot.collision.lowest_point_z(geom_xpos, geom_xmat)
     shift = ground_heights_m(human_ground, targets.scales.leg, ground) - lowest_before
@@ -127,6 +131,12 @@ def retarget_clip(
         ground_shift_m=shift,
         dt_s=human.dt_s,
     )
+    feet = [int(b) for b in robot.key_body_ids[[1, 5]] if b >= 0]
+    slip = robot_foot_slip_m_s(robot.collision, geom_xpos, geom_xmat, body_xpos, feet, shift, human.dt_s) if feet else {}
+    toes = [human.skeleton.index("LeftToe"), human.skeleton.index("RightToe")]
+    leg = targets.scales.leg
+    slip["human_toe_slip_m_s"] = human_toe_slip_m_s(leg * human.joint_pos_w[:, toes], leg * human_ground.floor_z_m, human.dt_s)
+    metrics.update({k: round(v, 6) for k, v in slip.items()})
     metrics.update({f"scale_{k}": v for k, v in targets.scales.to_json().items()})
     qpos[:, 2] += shift
     key_pos[:, :, 2] += shift[:, None]

@@ -1,14 +1,22 @@
 """Human motion -> per-frame IK targets for one robot.
 
-Scale: each human bone is scaled by the ratio of the robot's limb length to the human's, one ratio
-per segment class (``leg``: thigh, shank, foot; ``arm``: upper arm, forearm; ``torso``: spine,
-neck, head and shoulder blades), measured between the IK points of the robot (standing pose) and
-the human joints (median over the clip, the bones are rigid). The two lateral bones get the
-ratio that gives the robot's widths, ``hip_width`` (Hips -> UpLeg) and ``shoulder_width``
-(Shoulder -> Arm, after the torso-scaled shoulder blades), but never less than the torso ratio. Targets are rebuilt down the human
-tree, so every segment keeps its direction and gets the robot's length; the root (Hips) is
-scaled by the leg ratio. A robot with the human's proportions at a smaller size gets one ratio
-everywhere; a wide-hipped robot keeps its feet apart instead of crossing them.
+Scale: each human bone is scaled by the ratio of the robot's segment length to the human's, one
+ratio per bone class (``per_bone``, the default: ``thigh`` UpLeg -> Leg, ``shin`` Leg -> Foot,
+``upper_arm`` Arm -> ForeArm, ``forearm`` ForeArm -> Hand; ``torso``: spine, neck, head and
+shoulder blades; the toe bone takes the whole-leg ratio ``leg``), measured between the IK points of
+the robot (standing pose) and the human joints (median over the clip, the bones are rigid).
+``per_limb`` uses one ratio per limb instead (``leg`` for thigh and shin, ``arm`` for upper arm and
+forearm), which bends a robot whose upper arm / forearm ratio differs from a human's at the wrong
+place. The two lateral bones get the ratio that gives the robot's widths, ``hip_width`` (Hips ->
+UpLeg) and ``shoulder_width`` (Shoulder -> Arm, after the torso-scaled shoulder blades), but never
+less than the torso ratio. Targets are rebuilt down the human tree, so every segment keeps its
+direction and gets the robot's length; the root (Hips) is scaled by the leg ratio. A robot with
+the human's proportions at a smaller size gets one ratio everywhere; a wide-hipped robot keeps its
+feet apart instead of crossing them.
+
+Stance feet (``stance_foot_lock``): while a human foot is in contact, the robot foot's target keeps
+the horizontal position of its contact point and its yaw from touchdown
+(:mod:`crossbfm.retarget.stance`).
 
 Orientation targets come from anatomical frames built from joint positions (x forward, y left,
 z up), so they do not depend on the source's joint-frame conventions: the pelvis (hips line and
@@ -20,39 +28,69 @@ measured on the frames where the foot is flat on the ground and removed.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
 from crossbfm.datasets.human import HumanMotion
 from crossbfm.robots.model import RobotModel
 
-LEG_BONES = ("LeftLeg", "LeftFoot", "LeftToe", "RightLeg", "RightFoot", "RightToe")
-ARM_BONES = ("LeftForeArm", "LeftHand", "RightForeArm", "RightHand")
+THIGH_BONES = ("LeftLeg", "RightLeg")
+SHIN_BONES = ("LeftFoot", "RightFoot")
+TOE_BONES = ("LeftToe", "RightToe")
+UPPER_ARM_BONES = ("LeftForeArm", "RightForeArm")
+FOREARM_BONES = ("LeftHand", "RightHand")
 HIP_BONES = ("LeftUpLeg", "RightUpLeg")
 CLAVICLE_BONES = ("LeftArm", "RightArm")
 KEY_BODY_HUMAN = ("LeftLeg", "LeftFoot", "LeftForeArm", "LeftHand", "RightLeg", "RightFoot", "RightForeArm", "RightHand")
 """Human joint of each key body, in :data:`KEY_BODIES` order (knee, foot, elbow, arm tip)."""
 
 
+@dataclass(frozen=True, kw_only=True)
+class TargetSettings:
+    """How human motion becomes IK targets.
+
+    Attributes:
+        bone_scales: ``per_bone`` (a ratio per thigh, shin, upper arm, forearm) or ``per_limb``
+            (one ratio per leg and per arm).
+        stance_foot_lock: Hold a stance foot's contact point (horizontal) and yaw from touchdown.
+        lock_release_s: After lift-off the lock's correction fades to zero over this time [s].
+    """
+
+    bone_scales: Literal["per_bone", "per_limb"] = "per_bone"
+    stance_foot_lock: bool = True
+    lock_release_s: float = 0.2
+
+
 @dataclass(frozen=True)
 class BodyScales:
-    """Robot / human length ratios per segment class (unitless)."""
+    """Robot / human length ratios per bone class (unitless); ``leg`` and ``arm`` are whole limbs."""
 
     leg: float
     arm: float
+    thigh: float
+    shin: float
+    upper_arm: float
+    forearm: float
     torso: float
     hip_width: float
     shoulder_width: float
 
     def to_json(self) -> dict[str, float]:
-        return {k: round(getattr(self, k), 6) for k in ("leg", "arm", "torso", "hip_width", "shoulder_width")}
+        return {k: round(getattr(self, k), 6) for k in self.__dataclass_fields__}
 
     def of_bone(self, joint: str) -> float:
         """Ratio of the bone ending at human joint ``joint``."""
-        if joint in LEG_BONES:
+        if joint in THIGH_BONES:
+            return self.thigh
+        if joint in SHIN_BONES:
+            return self.shin
+        if joint in TOE_BONES:
             return self.leg
-        if joint in ARM_BONES:
-            return self.arm
+        if joint in UPPER_ARM_BONES:
+            return self.upper_arm
+        if joint in FOREARM_BONES:
+            return self.forearm
         if joint in HIP_BONES:
             return self.hip_width
         if joint in CLAVICLE_BONES:
@@ -79,15 +117,25 @@ def _chain_length(points: dict[str, np.ndarray], names: tuple[str, ...]) -> np.n
     return sum(np.linalg.norm(points[b] - points[a], axis=-1) for a, b in zip(names[:-1], names[1:], strict=True))
 
 
+_SEGMENTS = {
+    "leg": ("UpLeg", "Leg", "Foot"),
+    "thigh": ("UpLeg", "Leg"),
+    "shin": ("Leg", "Foot"),
+    "arm": ("Arm", "ForeArm", "Hand"),
+    "upper_arm": ("Arm", "ForeArm"),
+    "forearm": ("ForeArm", "Hand"),
+}
+"""Limb and bone lengths: chains of human joints, measured on both sides and averaged."""
+
+
 def _lengths(points: dict[str, np.ndarray]) -> dict[str, float]:
-    """Median leg, arm and torso lengths [m] from named points ``(..., 3)`` (absent names skipped)."""
+    """Median limb, bone and torso lengths [m] from named points ``(..., 3)`` (absent names skipped)."""
     out = {}
-    sides = [s for s in ("Left", "Right") if all(f"{s}{n}" in points for n in ("UpLeg", "Leg", "Foot"))]
-    if sides:
-        out["leg"] = float(np.median(np.mean([_chain_length(points, (f"{s}UpLeg", f"{s}Leg", f"{s}Foot")) for s in sides], 0)))
-    sides = [s for s in ("Left", "Right") if all(f"{s}{n}" in points for n in ("Arm", "ForeArm", "Hand"))]
-    if sides:
-        out["arm"] = float(np.median(np.mean([_chain_length(points, (f"{s}Arm", f"{s}ForeArm", f"{s}Hand")) for s in sides], 0)))
+    for segment, chain in _SEGMENTS.items():
+        sides = [s for s in ("Left", "Right") if all(f"{s}{n}" in points for n in chain)]
+        if sides:
+            lengths = [_chain_length(points, tuple(f"{s}{n}" for n in chain)) for s in sides]
+            out[segment] = float(np.median(np.mean(lengths, 0)))
     if "LeftArm" in points and "RightArm" in points:
         mid = 0.5 * (points["LeftArm"] + points["RightArm"])
         out["torso"] = float(np.median(np.linalg.norm(mid - points["Hips"], axis=-1)))
@@ -108,8 +156,9 @@ def robot_ik_points_w(robot: RobotModel, qpos: np.ndarray) -> dict[str, np.ndarr
     return {p.human: positions[i] for i, p in enumerate(robot.config.ik_pairs)}
 
 
-def compute_scales(human: HumanMotion, robot: RobotModel) -> BodyScales:
-    """Length ratios robot / human per segment class; a class the robot lacks uses the leg ratio."""
+def compute_scales(human: HumanMotion, robot: RobotModel, bone_scales: str = "per_bone") -> BodyScales:
+    """Length ratios robot / human per bone class; a class the robot lacks uses its limb's ratio
+    (or the leg ratio); ``bone_scales="per_limb"`` gives each bone its limb's ratio."""
     names = human.skeleton.joint_names
     points = {n: human.joint_pos_w[:, i] for i, n in enumerate(names)}
     human_lengths = _lengths(points)
@@ -129,8 +178,13 @@ def compute_scales(human: HumanMotion, robot: RobotModel) -> BodyScales:
         shoulder_width = (robot_lengths["shoulder_width"] - torso * blades) / clavicles
     # never narrower than the torso ratio: the IK points are joint centres inside the robot's
     # shoulders and hips, and pulling the limbs in further drives them into the trunk
+    arm = ratio.get("arm", leg)
+    per_bone = bone_scales == "per_bone"
     return BodyScales(
-        leg=leg, arm=ratio.get("arm", leg), torso=torso,
+        leg=leg, arm=arm,
+        thigh=ratio.get("thigh", leg) if per_bone else leg, shin=ratio.get("shin", leg) if per_bone else leg,
+        upper_arm=ratio.get("upper_arm", arm) if per_bone else arm, forearm=ratio.get("forearm", arm) if per_bone else arm,
+        torso=torso,
         hip_width=max(torso, ratio.get("hip_width", torso)), shoulder_width=float(max(torso, shoulder_width)),
     )
 
@@ -184,17 +238,30 @@ def anatomical_frames_w(human: HumanMotion, foot_contact: np.ndarray) -> dict[st
     return frames
 
 
-def build_ik_targets(human: HumanMotion, robot: RobotModel, foot_contact: np.ndarray) -> IKTargets:
+def build_ik_targets(
+    human: HumanMotion,
+    robot: RobotModel,
+    foot_flat: np.ndarray,
+    foot_contact: np.ndarray,
+    settings: TargetSettings | None = None,
+) -> IKTargets:
     """Targets for every IK pair of ``robot`` on every frame of ``human``.
 
     Orientation targets are the anatomical frame times the robot body's orientation in its
     standing pose (root at identity), so a neutral human posture maps to the standing robot.
+
+    Args:
+        foot_flat: ``(T, 2)`` left/right foot flat on the floor (the feet's neutral pitch).
+        foot_contact: ``(T, 2)`` left/right foot in contact (the stance-foot lock).
     """
     import mujoco
 
-    scales = compute_scales(human, robot)
+    from crossbfm.retarget.stance import lock_stance_feet
+
+    settings = settings or TargetSettings()
+    scales = compute_scales(human, robot, settings.bone_scales)
     scaled = scaled_joint_positions_w(human, scales)
-    frames = anatomical_frames_w(human, foot_contact)
+    frames = anatomical_frames_w(human, foot_flat)
     data = mujoco.MjData(robot.model)
     data.qpos[:] = robot.standing_qpos
     mujoco.mj_kinematics(robot.model, data)
@@ -207,4 +274,7 @@ def build_ik_targets(human: HumanMotion, robot: RobotModel, foot_contact: np.nda
         if pair.orientation_weight > 0:
             standing_rot = data.xmat[robot.body_id(pair.point.body)].reshape(3, 3)
             rot_w[:, k] = frames[pair.human] @ standing_rot
+    if settings.stance_foot_lock:
+        release_frames = max(1, round(settings.lock_release_s * human.fps))
+        pos_w, rot_w = lock_stance_feet(robot, pos_w, rot_w, foot_contact, release_frames)
     return IKTargets(pos_w=pos_w, rot_w=rot_w, scales=scales)

@@ -1,0 +1,134 @@
+"""Foot slip of a retargeted clip, two ways, and the human toe's for scale (speeds in m/s).
+
+* Body origin (a): horizontal speed of each foot body's origin between frames ``t`` and
+  ``t + 1`` while the foot's lowest collision point is within ``near_floor_m`` of the floor on
+  both frames.
+* Contact point (b): horizontal speed of the foot's lowest *material* point: the point of the
+  collision geometry that is lowest at ``t``, followed to ``t + 1`` on the same geom (the same
+  point of the geometry, not the lowest point at ``t + 1``), while that point stays within
+  ``near_floor_m`` of the floor on both frames. A foot rolling over its sole without sliding
+  scores 0 here; a body-origin metric sees the roll as motion.
+* Human toe: the scaled human toe joint's horizontal speed while it is within ``near_floor_m``
+  of the (scaled) human floor on both frames.
+
+Each figure is the mean over the qualifying (foot, frame) pairs of both feet; 0 without any.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from crossbfm.robots.geometry import CollisionGeometry
+
+NEAR_FLOOR_M = 0.02
+_SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _MESH = 2, 3, 4, 5, 6, 7
+
+
+def lowest_local_points(geometry: CollisionGeometry, k: int, row: np.ndarray) -> np.ndarray | None:
+    """``(T, 3)`` point of collision geom ``k`` (geom frame) with the least ``row @ point``: the lowest
+    point when ``row`` ``(T, 3)`` holds the world z of each geom axis per frame (the extreme point
+    along any direction ``-u`` given its geom-frame components); ``None`` for a plane."""
+    kind, size = geometry.types[k], geometry.sizes[k]
+    if kind == _SPHERE:
+        return -size[0] * row
+    if kind == _CAPSULE:
+        return -size[0] * row - size[1] * np.sign(row[:, 2:3]) * np.array([0.0, 0.0, 1.0])
+    if kind == _ELLIPSOID:
+        squared = size**2 * row
+        return -squared / np.sqrt(np.sum(size**2 * row**2, axis=-1, keepdims=True))
+    if kind == _CYLINDER:
+        radial = row * np.array([1.0, 1.0, 0.0])
+        norm = np.linalg.norm(radial, axis=-1, keepdims=True)
+        rim = -size[0] * np.divide(radial, norm, out=np.zeros_like(radial), where=norm > 1e-12)
+        return rim - size[1] * np.sign(row[:, 2:3]) * np.array([0.0, 0.0, 1.0])
+    if kind == _BOX:
+        return -np.sign(row) * size
+    if kind == _MESH:
+        vertices = geometry.hull_vertices[k]  # (3, V)
+        return vertices.T[np.argmin(row @ vertices, axis=-1)]
+    return None
+
+
+def lowest_material_points_w(
+    geometry: CollisionGeometry, geom_xpos: np.ndarray, geom_xmat: np.ndarray, body: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The lowest collision point of ``body`` on each frame and the same material point one frame later.
+
+    Args:
+        geom_xpos: ``(T, ngeom, 3)``; geom_xmat: ``(T, ngeom, 9)`` (per-frame ``data.geom_*``).
+
+    Returns:
+        ``(T, 3)`` world position of the lowest point at ``t``, and ``(T - 1, 3)`` world position
+        at ``t + 1`` of the point that was lowest at ``t``.
+    """
+    num_frames = geom_xpos.shape[0]
+    best_z = np.full(num_frames, np.inf)
+    best_geom = np.zeros(num_frames, dtype=np.int64)
+    best_local = np.zeros((num_frames, 3))
+    for k, g in enumerate(geometry.geom_ids):
+        if geometry.geom_body[k] != body:
+            continue
+        rot = geom_xmat[:, g].reshape(-1, 3, 3)
+        local = lowest_local_points(geometry, k, rot[:, 2, :])
+        if local is None:
+            continue
+        z = geom_xpos[:, g, 2] + np.einsum("tj,tj->t", rot[:, 2, :], local)
+        lower = z < best_z
+        best_z[lower], best_geom[lower], best_local[lower] = z[lower], g, local[lower]
+    if not np.isfinite(best_z).all():
+        raise ValueError(f"body {body} has no collision geom with a lowest point")
+    frames = np.arange(num_frames)
+    rot = geom_xmat[frames, best_geom].reshape(-1, 3, 3)
+    now = geom_xpos[frames, best_geom] + np.einsum("tij,tj->ti", rot, best_local)
+    rot_next = geom_xmat[frames[1:], best_geom[:-1]].reshape(-1, 3, 3)
+    later = geom_xpos[frames[1:], best_geom[:-1]] + np.einsum("tij,tj->ti", rot_next, best_local[:-1])
+    return now, later
+
+
+def _mean_speed(step_xy_m: list[np.ndarray], keep: list[np.ndarray], dt_s: float) -> float:
+    speeds = np.concatenate([np.linalg.norm(s, axis=-1)[k] for s, k in zip(step_xy_m, keep, strict=True)]) / dt_s
+    return float(speeds.mean()) if speeds.size else 0.0
+
+
+def robot_foot_slip_m_s(
+    geometry: CollisionGeometry,
+    geom_xpos: np.ndarray,
+    geom_xmat: np.ndarray,
+    body_xpos: np.ndarray,
+    foot_bodies: list[int],
+    ground_shift_m: np.ndarray,
+    dt_s: float,
+    near_floor_m: float = NEAR_FLOOR_M,
+) -> dict[str, float]:
+    """Body-origin (a) and contact-point (b) slip [m/s] of the robot's feet.
+
+    Args:
+        geom_xpos / geom_xmat: ``(T, ngeom, 3)`` / ``(T, ngeom, 9)`` before the ground shift.
+        body_xpos: ``(T, nbody, 3)`` body origins before the ground shift.
+        foot_bodies: body ids of the feet.
+        ground_shift_m: ``(T,)`` vertical shift that puts the motion on the floor (z = 0).
+    """
+    origin_steps, origin_keep, point_steps, point_keep = [], [], [], []
+    for body in foot_bodies:
+        now, later = lowest_material_points_w(geometry, geom_xpos, geom_xmat, body)
+        low_now = now[:, 2] + ground_shift_m
+        near = low_now <= near_floor_m
+        origin_steps.append(np.diff(body_xpos[:, body, :2], axis=0))
+        origin_keep.append(near[:-1] & near[1:])
+        point_steps.append(later[:, :2] - now[:-1, :2])
+        point_keep.append(near[:-1] & (later[:, 2] + ground_shift_m[1:] <= near_floor_m))
+    return {
+        "foot_slip_body_origin_m_s": _mean_speed(origin_steps, origin_keep, dt_s),
+        "foot_slip_contact_point_m_s": _mean_speed(point_steps, point_keep, dt_s),
+    }
+
+
+def human_toe_slip_m_s(toe_pos_w: np.ndarray, floor_z_m: float, dt_s: float, near_floor_m: float = NEAR_FLOOR_M) -> float:
+    """Mean horizontal toe speed [m/s] while the toe is within ``near_floor_m`` of the floor on both frames.
+
+    Args:
+        toe_pos_w: ``(T, 2, 3)`` left/right toe joints (scaled to the robot, like ``floor_z_m``).
+    """
+    near = toe_pos_w[:, :, 2] - floor_z_m <= near_floor_m  # (T, 2)
+    steps = np.diff(toe_pos_w[:, :, :2], axis=0)  # (T - 1, 2, 2)
+    return _mean_speed([steps[:, 0], steps[:, 1]], [near[:-1, 0] & near[1:, 0], near[:-1, 1] & near[1:, 1]], dt_s)

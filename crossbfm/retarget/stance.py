@@ -1,0 +1,116 @@
+"""Stance-foot lock: a foot in contact keeps its contact point's horizontal position and its yaw.
+
+For each foot IK pair (``LeftFoot``, ``RightFoot``), while the human foot is in contact:
+
+* the target yaw (heading of the body's forward axis, world z rotation) is held at its value on
+  the touchdown frame, by turning the target orientation about the world z axis;
+* the target position moves horizontally so that the foot's contact point (the front of the sole,
+  where a rigid robot foot pivots when the heel lifts: the human toe stays on the floor then)
+  stays at its touchdown position. Height and tilt keep following the human.
+
+At lift-off the correction (yaw angle and horizontal offset) fades linearly to zero over
+``release_frames``, so the target never jumps; a touchdown during the fade starts its lock from the
+corrected target, which is continuous too.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from crossbfm.retarget.slip import lowest_local_points
+from crossbfm.robots.model import RobotModel
+
+FOOT_PAIRS = ("LeftFoot", "RightFoot")
+_SOLE_FRONT_DIRECTIONS_W = np.array([[0.5, 0.1, -1.0], [0.5, -0.1, -1.0]])
+"""Support directions (standing robot, facing +x) whose extreme points are the sole's front corners."""
+
+
+def sole_front_point_b(robot: RobotModel, body: int) -> np.ndarray:
+    """``(3,)`` front-centre point of ``body``'s sole in the body frame (standing pose): the mean of
+    the collision geometry's extreme points towards front-left-down and front-right-down."""
+    import mujoco
+
+    data = mujoco.MjData(robot.model)
+    data.qpos[:] = robot.standing_qpos
+    mujoco.mj_kinematics(robot.model, data)
+    geometry = robot.collision
+    points = []
+    for direction in _SOLE_FRONT_DIRECTIONS_W / np.linalg.norm(_SOLE_FRONT_DIRECTIONS_W, axis=1, keepdims=True):
+        best, best_score = None, -np.inf
+        for k, g in enumerate(geometry.geom_ids):
+            if geometry.geom_body[k] != body:
+                continue
+            rot = data.geom_xmat[g].reshape(3, 3)
+            local = lowest_local_points(geometry, k, (rot.T @ -direction)[None])
+            if local is None:
+                continue
+            point = data.geom_xpos[g] + rot @ local[0]
+            if point @ direction > best_score:
+                best, best_score = point, point @ direction
+        if best is None:
+            raise ValueError(f"robot {robot.name!r}: foot body {robot.model.body(body).name!r} has no collision geom")
+        points.append(best)
+    centre_w = np.mean(points, axis=0)
+    rot_b = data.xmat[body].reshape(3, 3)
+    return rot_b.T @ (centre_w - data.xpos[body])
+
+
+def _yaw_rad(rot: np.ndarray, forward_b: np.ndarray) -> float:
+    forward_w = rot @ forward_b
+    return float(np.arctan2(forward_w[1], forward_w[0]))
+
+
+def _rot_z(angle_rad: float) -> np.ndarray:
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def lock_stance_feet(
+    robot: RobotModel, pos_w: np.ndarray, rot_w: np.ndarray, foot_contact: np.ndarray, release_frames: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Targets ``(T, K, 3)`` / ``(T, K, 3, 3)`` with the stance feet locked (new arrays).
+
+    Args:
+        foot_contact: ``(T, 2)`` left/right human foot in contact.
+        release_frames: Frames over which the correction fades after lift-off (>= 1).
+    """
+    import mujoco
+
+    pos_w, rot_w = pos_w.copy(), rot_w.copy()
+    pairs = robot.config.ik_pairs
+    humans = [p.human for p in pairs]
+    data = mujoco.MjData(robot.model)
+    data.qpos[:] = robot.standing_qpos
+    mujoco.mj_kinematics(robot.model, data)
+    for side, name in enumerate(FOOT_PAIRS):
+        if name not in humans:
+            continue
+        k = humans.index(name)
+        body = int(robot.ik_body_ids[k])
+        contact_b = sole_front_point_b(robot, body) - robot.ik_offsets_m[k]  # from the IK point, body frame
+        forward_b = data.xmat[body].reshape(3, 3).T @ np.array([1.0, 0.0, 0.0])  # the standing robot faces +x
+        turn = pairs[k].orientation_weight > 0
+        yaw_fix, xy_fix = 0.0, np.zeros(2)  # the correction applied on the current frame
+        anchor = None  # (yaw [rad], contact point xy [m]) held since touchdown
+        faded_from, since_lift_off = (0.0, np.zeros(2)), release_frames
+        for t in range(len(pos_w)):
+            rot, pos = rot_w[t, k], pos_w[t, k]
+            yaw = _yaw_rad(rot, forward_b)
+            if foot_contact[t, side]:
+                if anchor is None:  # touchdown: hold the corrected target of this frame
+                    turned = _rot_z(yaw_fix) @ rot if turn else rot
+                    anchor = (yaw + yaw_fix, pos[:2] + xy_fix + (turned @ contact_b)[:2])
+                if turn:
+                    yaw_fix = float(np.angle(np.exp(1j * (anchor[0] - yaw))))
+                turned = _rot_z(yaw_fix) @ rot if turn else rot
+                xy_fix = anchor[1] - pos[:2] - (turned @ contact_b)[:2]
+            else:
+                if anchor is not None:  # lift-off: fade the last correction out
+                    anchor, faded_from, since_lift_off = None, (yaw_fix, xy_fix.copy()), 0
+                since_lift_off += 1
+                remaining = max(0.0, 1.0 - since_lift_off / release_frames)
+                yaw_fix, xy_fix = faded_from[0] * remaining, faded_from[1] * remaining
+            if turn:
+                rot_w[t, k] = _rot_z(yaw_fix) @ rot
+            pos_w[t, k, :2] = pos[:2] + xy_fix
+    return pos_w, rot_w
