@@ -81,7 +81,7 @@ def retarget_clip(
         joint = human.skeleton.joint_names[int(np.argmax(~np.all(np.isfinite(human.joint_pos_w[t]), axis=1)))]
         raise InputError(f"{where}: non-finite human joint position at frame {human.start_frame + t} (joint {joint!r})")
     human_ground = analyse_human_ground(human, ground)
-    targets = build_ik_targets(human, robot, human_ground.foot_flat, human_ground.foot_contact, target_settings)
+    targets = build_ik_targets(human, robot, human_ground, target_settings)
     solver = make_backend(backend, robot, settings, human.dt_s) if isinstance(backend, str) else backend
     root_pair = [p.point.body for p in robot.config.ik_pairs].index(robot.config.root_body)
     solver.reset(initial_qpos(robot, targets.pos_w[0, root_pair], targets.rot_w[0, root_pair]))

@@ -1,6 +1,14 @@
-"""Stance-foot lock: a foot in contact keeps its contact point's horizontal position and its yaw.
+"""Foot targets on the floor: the human's foot clearance, and the stance-foot lock.
 
-For each foot IK pair (``LeftFoot``, ``RightFoot``), while the human foot is in contact:
+Foot clearance: the robot's foot sole follows the human foot's height above the floor (the lower
+of the toe and the heel, scaled by the leg ratio) rather than the scaled ankle. The ankle sits at a
+different height above the sole on every robot, so a scaled ankle puts a robot's swing foot
+skimming the floor where the human's clears it, and a stance foot above or into it. The target
+floor is the 2nd percentile over the clip of the feet's lowest points at the unadjusted targets
+(the human floor's definition, :mod:`crossbfm.retarget.ground`), so the targets' height relative
+to the pelvis keeps its scale.
+
+Stance-foot lock: for each foot IK pair (``LeftFoot``, ``RightFoot``), while the human foot is in contact:
 
 * the target yaw (heading of the body's forward axis, world z rotation) is held at its value on
   the touchdown frame, by turning the target orientation about the world z axis;
@@ -53,6 +61,58 @@ def sole_front_point_b(robot: RobotModel, body: int) -> np.ndarray:
     centre_w = np.mean(points, axis=0)
     rot_b = data.xmat[body].reshape(3, 3)
     return rot_b.T @ (centre_w - data.xpos[body])
+
+
+def _foot_geometry_b(robot: RobotModel, data, body: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """``(collision index, geom position (3,), geom rotation (3, 3))`` of ``body``'s geoms in its frame."""
+    rot_b = data.xmat[body].reshape(3, 3)
+    geometry = robot.collision
+    return [
+        (k, rot_b.T @ (data.geom_xpos[g] - data.xpos[body]), rot_b.T @ data.geom_xmat[g].reshape(3, 3))
+        for k, g in enumerate(geometry.geom_ids)
+        if geometry.geom_body[k] == body
+    ]
+
+
+def _lowest_offset_z(robot: RobotModel, foot: list, point_b: np.ndarray, rot_w: np.ndarray) -> np.ndarray:
+    """``(T,)`` height of the foot's lowest collision point above a body point ``point_b`` when the
+    body has orientation ``rot_w`` ``(T, 3, 3)``."""
+    lowest = np.full(len(rot_w), np.inf)
+    for k, pos_b, rot_gb in foot:
+        geom_rot = rot_w @ rot_gb  # (T, 3, 3)
+        local = lowest_local_points(robot.collision, k, geom_rot[:, 2, :])
+        if local is None:
+            continue
+        z = (rot_w @ (pos_b - point_b))[:, 2] + np.einsum("tj,tj->t", geom_rot[:, 2, :], local)
+        lowest = np.minimum(lowest, z)
+    return lowest
+
+
+def follow_foot_clearance(
+    robot: RobotModel, pos_w: np.ndarray, rot_w: np.ndarray, clearance_m: np.ndarray
+) -> np.ndarray:
+    """Foot target heights moved so the foot's lowest point is ``clearance_m`` ``(T, 2)`` above the
+    target floor; returns new ``pos_w`` ``(T, K, 3)``."""
+    import mujoco
+
+    pos_w = pos_w.copy()
+    humans = [p.human for p in robot.config.ik_pairs]
+    data = mujoco.MjData(robot.model)
+    data.qpos[:] = robot.standing_qpos
+    mujoco.mj_kinematics(robot.model, data)
+    feet = [(side, humans.index(name)) for side, name in enumerate(FOOT_PAIRS) if name in humans]
+    offsets = {}
+    for side, k in feet:
+        foot = _foot_geometry_b(robot, data, int(robot.ik_body_ids[k]))
+        if not foot:
+            raise ValueError(f"robot {robot.name!r}: foot body {robot.config.ik_pairs[k].point.body!r} has no collision geom")
+        offsets[side] = _lowest_offset_z(robot, foot, robot.ik_offsets_m[k], rot_w[:, k])
+    if not feet:
+        return pos_w
+    floor_z = float(np.percentile(np.concatenate([pos_w[:, k, 2] + offsets[side] for side, k in feet]), 2.0))
+    for side, k in feet:
+        pos_w[:, k, 2] = floor_z + clearance_m[:, side] - offsets[side]
+    return pos_w
 
 
 def _yaw_rad(rot: np.ndarray, forward_b: np.ndarray) -> float:

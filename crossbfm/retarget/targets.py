@@ -14,9 +14,10 @@ direction and gets the robot's length; the root (Hips) is scaled by the leg rati
 the human's proportions at a smaller size gets one ratio everywhere; a wide-hipped robot keeps its
 feet apart instead of crossing them.
 
-Stance feet (``stance_foot_lock``): while a human foot is in contact, the robot foot's target keeps
+Feet (:mod:`crossbfm.retarget.stance`): with ``foot_clearance`` the foot soles follow the human
+feet's height above the floor instead of the scaled ankles; with ``stance_foot_lock``, while a human foot is in contact, the robot foot's target keeps
 the horizontal position of its contact point and its yaw from touchdown
-(:mod:`crossbfm.retarget.stance`).
+.
 
 Orientation targets come from anatomical frames built from joint positions (x forward, y left,
 z up), so they do not depend on the source's joint-frame conventions: the pelvis (hips line and
@@ -33,6 +34,7 @@ from typing import Literal
 import numpy as np
 
 from crossbfm.datasets.human import HumanMotion
+from crossbfm.retarget.ground import HumanGround
 from crossbfm.robots.model import RobotModel
 
 THIGH_BONES = ("LeftLeg", "RightLeg")
@@ -53,11 +55,13 @@ class TargetSettings:
     Attributes:
         bone_scales: ``per_bone`` (a ratio per thigh, shin, upper arm, forearm) or ``per_limb``
             (one ratio per leg and per arm).
+        foot_clearance: Foot soles at the human feet's (scaled) height above the floor.
         stance_foot_lock: Hold a stance foot's contact point (horizontal) and yaw from touchdown.
         lock_release_s: After lift-off the lock's correction fades to zero over this time [s].
     """
 
     bone_scales: Literal["per_bone", "per_limb"] = "per_bone"
+    foot_clearance: bool = True
     stance_foot_lock: bool = True
     lock_release_s: float = 0.2
 
@@ -238,11 +242,24 @@ def anatomical_frames_w(human: HumanMotion, foot_contact: np.ndarray) -> dict[st
     return frames
 
 
+def human_foot_clearance_m(human: HumanMotion, ground: HumanGround) -> np.ndarray:
+    """``(T, 2)`` left/right foot height above the floor [m]: the lower of the toe and the heel,
+    the heel being the ankle's height above its median height while the foot is flat."""
+    pos = human.joint_pos_w
+    out = np.empty((human.num_frames, 2))
+    for side, name in enumerate(("Left", "Right")):
+        toe = pos[:, human.skeleton.index(f"{name}Toe"), 2]
+        ankle = pos[:, human.skeleton.index(f"{name}Foot"), 2]
+        flat = ground.foot_flat[:, side]
+        ankle_flat = np.median(ankle[flat]) if flat.any() else np.percentile(ankle, 5.0)
+        out[:, side] = np.maximum(0.0, np.minimum(toe - ground.floor_z_m, ankle - ankle_flat))
+    return out
+
+
 def build_ik_targets(
     human: HumanMotion,
     robot: RobotModel,
-    foot_flat: np.ndarray,
-    foot_contact: np.ndarray,
+    ground: HumanGround,
     settings: TargetSettings | None = None,
 ) -> IKTargets:
     """Targets for every IK pair of ``robot`` on every frame of ``human``.
@@ -251,17 +268,16 @@ def build_ik_targets(
     standing pose (root at identity), so a neutral human posture maps to the standing robot.
 
     Args:
-        foot_flat: ``(T, 2)`` left/right foot flat on the floor (the feet's neutral pitch).
-        foot_contact: ``(T, 2)`` left/right foot in contact (the stance-foot lock).
+        ground: The human's floor and foot contacts (neutral foot pitch, clearance, stance lock).
     """
     import mujoco
 
-    from crossbfm.retarget.stance import lock_stance_feet
+    from crossbfm.retarget.stance import follow_foot_clearance, lock_stance_feet
 
     settings = settings or TargetSettings()
     scales = compute_scales(human, robot, settings.bone_scales)
     scaled = scaled_joint_positions_w(human, scales)
-    frames = anatomical_frames_w(human, foot_flat)
+    frames = anatomical_frames_w(human, ground.foot_flat)
     data = mujoco.MjData(robot.model)
     data.qpos[:] = robot.standing_qpos
     mujoco.mj_kinematics(robot.model, data)
@@ -274,7 +290,9 @@ def build_ik_targets(
         if pair.orientation_weight > 0:
             standing_rot = data.xmat[robot.body_id(pair.point.body)].reshape(3, 3)
             rot_w[:, k] = frames[pair.human] @ standing_rot
+    if settings.foot_clearance:
+        pos_w = follow_foot_clearance(robot, pos_w, rot_w, scales.leg * human_foot_clearance_m(human, ground))
     if settings.stance_foot_lock:
         release_frames = max(1, round(settings.lock_release_s * human.fps))
-        pos_w, rot_w = lock_stance_feet(robot, pos_w, rot_w, foot_contact, release_frames)
+        pos_w, rot_w = lock_stance_feet(robot, pos_w, rot_w, ground.foot_contact, release_frames)
     return IKTargets(pos_w=pos_w, rot_w=rot_w, scales=scales)
