@@ -13,8 +13,15 @@ damping 0.5, ``dt`` = the model timestep, configuration limits only, and its two
 frame (stage 1: orientations + root position, stage 2: everything), each stage iterating while
 the task error drops by more than 1e-3, up to 10 times. Its ground handling is GMR's: one
 constant height offset for the clip (the first frame's lowest point on the floor); CrossBFM's
-per-frame ground handling is not applied to it. Joint MAE is against ``g1_reference`` (another
-retargeter's G1 output), for the clips that have one.
+per-frame ground handling is not applied to it, nor CrossBFM's foot targets (sole clearance and
+stance-foot lock); it gets the per-bone scaled targets. Joint MAE is against ``g1_reference``
+(another retargeter's G1 output), for the clips that have one.
+
+Ablations of CrossBFM's mink run, each changing one thing: ``-per-limb`` (one scale per limb
+instead of per bone: elbow / arm-tip error), ``-no-feet`` (no sole clearance, no stance lock: foot
+slip), ``-collision`` (mink's collision-avoidance limit on: self-contacts and its cost in frames/s).
+Slip (a) is the foot body origin's, (b) the foot's lowest material point's, both while near the
+floor (:mod:`crossbfm.retarget.slip`); "toe" is the scaled human toe's on the same terms.
 """
 
 from __future__ import annotations
@@ -32,30 +39,47 @@ import numpy as np
 from crossbfm.datasets.bvh import load_bvh
 from crossbfm.paths import shared_dir
 from crossbfm.retarget.base import IKSettings
+from crossbfm.retarget.targets import TargetSettings
 from crossbfm.retarget.compare import joint_mae_rad, read_reference_csv
 from crossbfm.retarget.metrics import FLOATING_M, PENETRATION_M
 from crossbfm.retarget.retargeter import retarget_clip
+from crossbfm.retarget.slip import motion_foot_slip_m_s
 from crossbfm.robots import compile_robot
 from crossbfm.robots.model import RobotModel
 from crossbfm.rotations import matrix_to_quat
 
 CLIPS = ("dance1_subject1", "walk4_subject1", "fallAndGetUp1_subject1", "obstacles1_subject1")
 ROBOTS = ("g1", "t1", "n1")
-METHODS = ("crossbfm-mink", "crossbfm-placo", "gmr-mink")
+NO_FEET = TargetSettings(foot_clearance=False, stance_foot_lock=False)
+METHODS: dict[str, tuple[str, IKSettings, TargetSettings]] = {
+    "crossbfm-mink": ("mink", IKSettings(), TargetSettings()),
+    "crossbfm-placo": ("placo", IKSettings(), TargetSettings()),
+    "gmr-mink": ("gmr", IKSettings(), NO_FEET),
+    "crossbfm-mink-per-limb": ("mink", IKSettings(), TargetSettings(bone_scales="per_limb")),
+    "crossbfm-mink-no-feet": ("mink", IKSettings(), NO_FEET),
+    "crossbfm-mink-collision": ("mink", IKSettings(self_collision=True), TargetSettings()),
+}
+"""Method: (backend, IK settings, target settings)."""
 COLUMNS = (
     ("fps", "frames/s", "{:.0f}"),
     ("key_body_error_mean_m", "key err cm", "{:.1f}"),
-    ("key_body_error_max_m", "key max cm", "{:.1f}"),
+    ("key_body_error_elbow_mean_m", "elbow cm", "{:.1f}"),
+    ("key_body_error_arm_tip_mean_m", "arm tip cm", "{:.1f}"),
     ("joint_limit_violations", "limit viol", "{:d}"),
     ("lowest_point_m", "lowest cm", "{:.1f}"),
     ("penetration_frames_share", "below -1cm %", "{:.1f}"),
     ("floating_frames_share", "floating %", "{:.1f}"),
-    ("foot_skating_m_s", "skate m/s", "{:.3f}"),
+    ("foot_slip_body_origin_m_s", "slip a cm/s", "{:.1f}"),
+    ("foot_slip_contact_point_m_s", "slip b cm/s", "{:.1f}"),
+    ("human_toe_slip_m_s", "toe cm/s", "{:.1f}"),
     ("self_contacts_per_frame", "self-cont/fr", "{:.2f}"),
     ("ik_iterations_mean", "iters/fr", "{:.1f}"),
     ("joint_mae_rad", "MAE ref rad", "{:.3f}"),
 )
-CM_KEYS = ("key_body_error_mean_m", "key_body_error_max_m", "lowest_point_m")
+CM_KEYS = (
+    "key_body_error_mean_m", "key_body_error_elbow_mean_m", "key_body_error_arm_tip_mean_m", "lowest_point_m",
+    "foot_slip_body_origin_m_s", "foot_slip_contact_point_m_s", "human_toe_slip_m_s",
+)
 PERCENT_KEYS = ("penetration_frames_share", "floating_frames_share")
 
 
@@ -129,23 +153,28 @@ class GMRBackend:
         return self.configuration.q.copy(), used
 
 
-def _gmr_ground(result) -> dict[str, float]:
-    """GMR's ground: one constant offset (first frame's lowest point on the floor)."""
-    lowest = result.lowest_before_ground_m - result.lowest_before_ground_m[0]
+def _gmr_ground(robot: RobotModel, result) -> dict[str, float]:
+    """GMR's ground: one constant offset (first frame's lowest point on the floor), and the slip
+    figures on that floor."""
+    offset = -result.lowest_before_ground_m[0]
+    lowest = result.lowest_before_ground_m + offset
     contact = result.human_foot_contact.any(axis=1)
+    slip = motion_foot_slip_m_s(robot, result.motion.qpos, 1.0 / result.motion.fps, lowest_point_m=lowest)
     return {
         "lowest_point_m": float(lowest.min()),
         "penetration_frames_share": float(np.mean(lowest < PENETRATION_M)),
         "floating_frames_share": float(np.mean(contact & (lowest > FLOATING_M))),
+        **slip,
     }
 
 
 def run_one(method: str, robot: RobotModel, human, reference: np.ndarray | None) -> dict:
-    if method == "gmr-mink":
-        result = retarget_clip(human, robot, backend=GMRBackend(robot))
-        metrics = {**result.metrics, **_gmr_ground(result)}
+    backend, settings, targets = METHODS[method]
+    if backend == "gmr":
+        result = retarget_clip(human, robot, backend=GMRBackend(robot), targets=targets)
+        metrics = {**result.metrics, **_gmr_ground(robot, result)}
     else:
-        result = retarget_clip(human, robot, backend=method.removeprefix("crossbfm-"), settings=IKSettings())
+        result = retarget_clip(human, robot, backend=backend, settings=settings, targets=targets)
         metrics = dict(result.metrics)
     metrics["fps"] = human.num_frames / result.timings_s["ik_cpu_s"]
     metrics["fps_wall"] = human.num_frames / result.timings_s["ik_s"]
@@ -184,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--robots", nargs="+", default=list(ROBOTS))
     parser.add_argument("--clips", nargs="+", default=list(CLIPS))
-    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     parser.add_argument("--frames", type=int, default=0, help="first N frames of each clip (0: whole clips)")
     parser.add_argument("--json", type=Path, help="also write every figure to this file")
     args = parser.parse_args(argv)
@@ -223,7 +252,10 @@ def main(argv: list[str] | None = None) -> int:
         peer = summary[robot_name].get("gmr-mink")
         ours = summary[robot_name].get("crossbfm-mink")
         if peer and ours:
-            lines.append([robot_name, "speed ratio", f"{ours['fps'] / peer['fps']:.1f}x"] + [""] * (len(COLUMNS) - 1))
+            slip_ratio = ours["foot_slip_contact_point_m_s"] / max(peer["foot_slip_contact_point_m_s"], 1e-9)
+            toe_ratio = ours["foot_slip_contact_point_m_s"] / max(ours["human_toe_slip_m_s"], 1e-9)
+            lines.append([robot_name, "mink / gmr", f"{ours['fps'] / peer['fps']:.1f}x"] + [""] * 8
+                         + [f"{slip_ratio:.2f}x", f"{toe_ratio:.2f}x toe"] + [""] * (len(COLUMNS) - 11))
     widths = [max(len(row[i]) for row in lines) for i in range(len(header))]
     for row in lines:
         print("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)))

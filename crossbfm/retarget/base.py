@@ -10,6 +10,11 @@ The first frame starts from the standing pose placed at the root target, without
 and first solves orientations and the root position alone (``orientation_first_iterations``)
 before the full task: the orientation-then-position phase that avoids folding limbs into a far
 local minimum.
+
+Optional (mink only): ``self_collision`` adds mink's ``CollisionAvoidanceLimit`` on the geom pairs
+between the limbs and the trunk and between limbs (:func:`self_collision_pairs`: where the
+retargeted clips' self-contacts are, arms against the trunk first), keeping them at least
+``self_collision_distance_m`` apart.
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ class IKSettings:
     posture_weight: float = 0.02
     damping: float = 1e-3
     velocity_limits: bool = True
+    self_collision: bool = False
+    self_collision_distance_m: float = 0.01
 
 
 class IKBackend(Protocol):
@@ -41,3 +48,40 @@ class IKBackend(Protocol):
 
     def solve(self, pos_w: np.ndarray, rot_w: np.ndarray) -> tuple[np.ndarray, int]:
         """Track targets ``(K, 3)`` / ``(K, 3, 3)``; return ``qpos (nq,)`` and iterations used."""
+
+
+LIMB_ROOTS = ("LeftArm", "RightArm", "LeftUpLeg", "RightUpLeg")
+"""Human joints whose IK bodies start a limb (its subtree); the bodies in no limb are the trunk."""
+
+
+def self_collision_pairs(robot) -> list[tuple[list[int], list[int]]]:
+    """Collision geom id groups to keep apart: each limb against the trunk and against every other
+    limb except its mirror arm (arms rarely meet; hands against hips and thighs do). ``robot`` is a
+    :class:`crossbfm.robots.model.RobotModel`; limbs are the subtrees of the :data:`LIMB_ROOTS` IK bodies."""
+    model = robot.model
+    humans = [p.human for p in robot.config.ik_pairs]
+    geometry = robot.collision
+
+    def in_subtree(body: int, root: int) -> bool:
+        while body > 0:
+            if body == root:
+                return True
+            body = int(model.body_parentid[body])
+        return False
+
+    limbs = {
+        name: [int(g) for k, g in enumerate(geometry.geom_ids) if in_subtree(int(geometry.geom_body[k]), int(robot.ik_body_ids[humans.index(name)]))]
+        for name in LIMB_ROOTS
+        if name in humans
+    }
+    limb_geoms = {g for geoms in limbs.values() for g in geoms}
+    trunk = [int(g) for g in geometry.geom_ids if int(g) not in limb_geoms]
+    names = list(limbs)
+    pairs = [(limbs[name], trunk) for name in names]
+    pairs += [
+        (limbs[a], limbs[b])
+        for i, a in enumerate(names)
+        for b in names[i + 1 :]
+        if {a, b} != {"LeftArm", "RightArm"}
+    ]
+    return [(a, b) for a, b in pairs if a and b]

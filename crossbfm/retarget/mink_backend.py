@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 
 from crossbfm.errors import CrossBFMError
-from crossbfm.retarget.base import IKSettings
+from crossbfm.retarget.base import IKSettings, self_collision_pairs
 from crossbfm.robots.model import RobotModel
 from crossbfm.rotations import matrix_to_rotvec
 
@@ -88,6 +88,15 @@ class MinkBackend:
         self.posture = mink.PostureTask(robot.model, cost=settings.posture_weight)
         self.posture.set_target(robot.standing_qpos)
         self.position_limits = [mink.ConfigurationLimit(robot.model)]
+        if settings.self_collision:
+            self.position_limits.append(
+                mink.CollisionAvoidanceLimit(
+                    robot.model,
+                    self_collision_pairs(robot),
+                    minimum_distance_from_collisions=settings.self_collision_distance_m,
+                    collision_detection_distance=settings.self_collision_distance_m + 0.02,
+                )
+            )
         speeds = {name: robot.config.max_joint_speed_rad_s for name in robot.joint_names}
         self.all_limits = self.position_limits + (
             [mink.VelocityLimit(robot.model, speeds)] if settings.velocity_limits else []

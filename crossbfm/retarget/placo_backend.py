@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from crossbfm.errors import CrossBFMError
+from crossbfm.errors import ConfigError, CrossBFMError
 from crossbfm.retarget.base import IKSettings
 from crossbfm.robots.model import RobotModel
 from crossbfm.rotations import matrix_to_quat, quat_to_matrix
@@ -42,6 +42,11 @@ class PlacoBackend:
     def __init__(self, robot: RobotModel, settings: IKSettings, dt_s: float) -> None:
         import placo
 
+        if settings.self_collision:
+            raise ConfigError(
+                f"robot {robot.name!r}: self-collision avoidance is a mink-backend option; "
+                "use backend 'mink' or self_collision = false"
+            )
         self.robot, self.settings, self.dt_s = robot, settings, dt_s
         xml, frames = kinematic_mjcf(robot)
         with tempfile.TemporaryDirectory() as folder:

@@ -44,6 +44,13 @@ class RetargetParams(Params):
     posture_weight: float = 0.02
     damping: float = 1e-3
     velocity_limits: bool = True
+    self_collision: bool = False
+    """mink's collision-avoidance limit between limbs and trunk (mink backend only; slower)."""
+    self_collision_distance_m: float = 0.01
+    bone_scales: Literal["per_bone", "per_limb"] = "per_bone"
+    foot_clearance: bool = True
+    stance_foot_lock: bool = True
+    lock_release_s: float = 0.2
     contact_height_m: float = 0.03
     contact_speed_m_s: float = 0.3
     ground_deadband_m: float = 0.05
@@ -52,6 +59,7 @@ class RetargetParams(Params):
 def _settings(params: RetargetParams):
     from crossbfm.retarget.base import IKSettings
     from crossbfm.retarget.ground import GroundSettings
+    from crossbfm.retarget.targets import TargetSettings
 
     ik = IKSettings(
         max_iterations=params.max_iterations,
@@ -61,13 +69,21 @@ def _settings(params: RetargetParams):
         posture_weight=params.posture_weight,
         damping=params.damping,
         velocity_limits=params.velocity_limits,
+        self_collision=params.self_collision,
+        self_collision_distance_m=params.self_collision_distance_m,
     )
     ground = GroundSettings(
         contact_height_m=params.contact_height_m,
         contact_speed_m_s=params.contact_speed_m_s,
         deadband_m=params.ground_deadband_m,
     )
-    return ik, ground
+    targets = TargetSettings(
+        bone_scales=params.bone_scales,
+        foot_clearance=params.foot_clearance,
+        stance_foot_lock=params.stance_foot_lock,
+        lock_release_s=params.lock_release_s,
+    )
+    return ik, ground, targets
 
 
 _ROBOTS: dict[tuple[str, str], object] = {}
@@ -99,6 +115,10 @@ class RetargetStage(Stage):
             raise ConfigError("retarget.robots is empty; name at least one robot")
         if params.max_iterations < 1 or params.first_frame_iterations < 1:
             raise ConfigError("retarget.max_iterations and retarget.first_frame_iterations must be >= 1")
+        if params.self_collision and params.backend != "mink":
+            raise ConfigError(f"retarget.self_collision needs backend 'mink', got {params.backend!r}")
+        if params.lock_release_s <= 0:
+            raise ConfigError(f"retarget.lock_release_s must be > 0 s, got {params.lock_release_s}")
         configs, missing = [], {}
         for name in params.robots:
             config = load_robot(name)
@@ -159,8 +179,10 @@ class RetargetStage(Stage):
         clip, robot_name = unit.labels["clip"], unit.labels["robot"]
         config = {c.name: c for c in map(load_robot, params.robots)}[robot_name]
         human = read_human_motion(ctx.input("ingest").unit_dir(clip) / HUMAN_FILE)
-        ik, ground = _settings(params)
-        result = retarget_clip(human, _compiled(config), backend=params.backend, settings=ik, ground=ground)
+        ik, ground, targets = _settings(params)
+        result = retarget_clip(
+            human, _compiled(config), backend=params.backend, settings=ik, ground=ground, targets=targets
+        )
         write_robot_motion(out_dir / MOTION_FILE, result.motion)
         return {"clip": clip, "robot": robot_name, **result.metrics}
 
