@@ -19,11 +19,12 @@ feet's height above the floor instead of the scaled ankles; with ``stance_foot_l
 the horizontal position of its contact point and its yaw from touchdown
 .
 
-Orientation targets come from anatomical frames built from joint positions (x forward, y left,
-z up), so they do not depend on the source's joint-frame conventions: the pelvis (hips line and
+Orientation targets of the trunk and feet come from anatomical frames built from joint positions
+(x forward, y left, z up), so they do not depend on the source's joint-frame conventions: the pelvis (hips line and
 the trunk axis Hips -> Neck), the chest (shoulder line and Spine -> Neck) and the feet (ankle ->
 toe, turned about the shank plane). A foot's neutral pitch (the toe sits lower than the ankle) is
-measured on the frames where the foot is flat on the ground and removed.
+measured on the frames where the foot is flat on the ground and removed. Hands, where the robot
+has wrist joints, get the hand joint's rotation (:mod:`crossbfm.retarget.hands`).
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ SHIN_BONES = ("LeftFoot", "RightFoot")
 TOE_BONES = ("LeftToe", "RightToe")
 UPPER_ARM_BONES = ("LeftForeArm", "RightForeArm")
 FOREARM_BONES = ("LeftHand", "RightHand")
+HAND_FRAMES = ("LeftHand", "RightHand")
+"""Hand orientation targets come from the hand joints' rotations (:mod:`crossbfm.retarget.hands`)."""
 HIP_BONES = ("LeftUpLeg", "RightUpLeg")
 CLAVICLE_BONES = ("LeftArm", "RightArm")
 KEY_BODY_HUMAN = ("LeftLeg", "LeftFoot", "LeftForeArm", "LeftHand", "RightLeg", "RightFoot", "RightForeArm", "RightHand")
@@ -272,6 +275,7 @@ def build_ik_targets(
     """
     import mujoco
 
+    from crossbfm.retarget.hands import hand_rotation_targets_w
     from crossbfm.retarget.stance import follow_foot_clearance, lock_stance_feet
 
     settings = settings or TargetSettings()
@@ -289,7 +293,10 @@ def build_ik_targets(
         pos_w[:, k] = scaled[:, human.skeleton.index(pair.human)]
         if pair.orientation_weight > 0:
             standing_rot = data.xmat[robot.body_id(pair.point.body)].reshape(3, 3)
-            rot_w[:, k] = frames[pair.human] @ standing_rot
+            if pair.human not in HAND_FRAMES:
+                rot_w[:, k] = frames[pair.human] @ standing_rot
+    for k, hand_rot_w in hand_rotation_targets_w(human, robot).items():
+        rot_w[:, k] = hand_rot_w
     if settings.foot_clearance:
         pos_w = follow_foot_clearance(robot, pos_w, rot_w, scales.leg * human_foot_clearance_m(human, ground))
     if settings.stance_foot_lock:

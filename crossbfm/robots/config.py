@@ -28,9 +28,10 @@ HUMAN_JOINTS: tuple[str, ...] = (
 # fmt: on
 """Human joint vocabulary of the IK pairs (LAFAN1 names, the ingest stage's skeleton)."""
 
-HUMAN_FRAMES: tuple[str, ...] = ("Hips", "Spine2", "LeftFoot", "RightFoot")
-"""Human joints with an anatomical frame (built from joint positions), so an IK pair on one of
-them may carry an orientation weight (see :mod:`crossbfm.retarget.targets`)."""
+HUMAN_FRAMES: tuple[str, ...] = ("Hips", "Spine2", "LeftFoot", "RightFoot", "LeftHand", "RightHand")
+"""Human joints with an orientation target (anatomical frames from joint positions; the hands from
+their joint rotations, on robots with wrist joints), so an IK pair on one of them may carry an
+orientation weight (see :mod:`crossbfm.retarget.targets`)."""
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
