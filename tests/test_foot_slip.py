@@ -1,0 +1,111 @@
+"""Foot slip metrics on inline MJCF feet with known motions: sliding, rolling, lifting."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from crossbfm.retarget.slip import human_toe_slip_m_s, lowest_material_points_w, robot_foot_slip_m_s
+from crossbfm.robots.geometry import CollisionGeometry
+
+DT_S = 1.0 / 30.0
+FOOT_XML = """
+<mujoco>
+  <worldbody>
+    <body name="foot">
+      <freejoint/>
+      {geom}
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def _model(geom: str):
+    return mujoco.MjModel.from_xml_string(FOOT_XML.format(geom=geom))
+
+
+def _frames(model, poses: list[tuple[np.ndarray, np.ndarray]]):
+    """geom_xpos, geom_xmat, body xpos for foot poses (position, quat wxyz)."""
+    data = mujoco.MjData(model)
+    out = [np.empty((len(poses), model.ngeom, 3)), np.empty((len(poses), model.ngeom, 9)), np.empty((len(poses), model.nbody, 3))]
+    for t, (pos, quat) in enumerate(poses):
+        data.qpos[:3], data.qpos[3:7] = pos, quat
+        mujoco.mj_kinematics(model, data)
+        out[0][t], out[1][t], out[2][t] = data.geom_xpos, data.geom_xmat, data.xpos
+    return out
+
+
+def _slip(model, poses):
+    geom_xpos, geom_xmat, body_xpos = _frames(model, poses)
+    return robot_foot_slip_m_s(CollisionGeometry(model), geom_xpos, geom_xmat, body_xpos, [1], np.zeros(len(poses)), DT_S)
+
+
+def _about_y(angle_rad: float) -> np.ndarray:
+    return np.array([np.cos(angle_rad / 2), 0.0, np.sin(angle_rad / 2), 0.0])
+
+
+def test_a_sliding_box_slips_at_its_speed():
+    model = _model('<geom type="box" size="0.1 0.05 0.02"/>')
+    speed = 0.5
+    poses = [(np.array([speed * DT_S * t, 0.0, 0.02]), np.array([1.0, 0, 0, 0])) for t in range(10)]
+    slip = _slip(model, poses)
+    assert slip["foot_slip_contact_point_m_s"] == pytest.approx(speed)
+    assert slip["foot_slip_body_origin_m_s"] == pytest.approx(speed)
+
+
+@pytest.mark.parametrize("geom", [
+    '<geom type="sphere" size="0.05"/>',
+    '<geom type="ellipsoid" size="0.05 0.05 0.05"/>',
+    '<geom type="capsule" size="0.05 0.03" euler="90 0 0"/>',
+])
+def test_rolling_without_sliding_is_no_contact_point_slip(geom):
+    """A ball (or a capsule lying across the direction of travel) rolling on the floor: the
+    material point under it is at rest, while its centre moves at radius x spin."""
+    model = _model(geom)
+    radius, spin = 0.05, 6.0  # [m], [rad/s]
+    poses = [(np.array([radius * spin * DT_S * t, 0.0, radius]), _about_y(spin * DT_S * t)) for t in range(12)]
+    slip = _slip(model, poses)
+    assert slip["foot_slip_body_origin_m_s"] == pytest.approx(radius * spin)
+    # one frame turns the ball by 0.2 rad: the bottom point moves by r (angle - sin angle), second order
+    assert slip["foot_slip_contact_point_m_s"] < 0.05 * radius * spin
+
+
+def test_a_heel_lifting_about_the_toe_edge_does_not_slip():
+    """A box foot pivoting about its front bottom edge (heel-off): the edge stays put, the origin moves."""
+    model = _model('<geom type="box" size="0.1 0.05 0.02" pos="0 0 0"/>')
+    edge_b = np.array([0.1, 0.0, -0.02])
+    poses = []
+    for t in range(1, 11):  # from a tilted start: on a flat box the lowest point is the sole's centre
+        quat = _about_y(0.04 * t)  # the toe end turns down about the edge: the heel lifts
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, quat)
+        poses.append((np.array([0.3, 0.0, 0.0]) - rot.reshape(3, 3) @ edge_b, quat))
+    geom_xpos, geom_xmat, _ = _frames(model, poses)
+    now, _ = lowest_material_points_w(CollisionGeometry(model), geom_xpos, geom_xmat, 1)
+    np.testing.assert_allclose(now, [[0.3, 0.0, 0.0]] * 10, atol=1e-12)  # the edge is the lowest point
+    slip = _slip(model, poses)
+    assert slip["foot_slip_body_origin_m_s"] > 0.005  # the origin swings about the edge
+    assert slip["foot_slip_contact_point_m_s"] < 1e-9
+
+
+def test_a_lifted_foot_is_not_counted_and_the_same_point_is_followed():
+    model = _model('<geom type="box" size="0.1 0.05 0.02"/>')
+    poses = [(np.array([0.1 * t, 0.0, 0.02 + (0.05 if t >= 5 else 0.0)]), np.array([1.0, 0, 0, 0])) for t in range(10)]
+    geom_xpos, geom_xmat, body_xpos = _frames(model, poses)
+    now, later = lowest_material_points_w(CollisionGeometry(model), geom_xpos, geom_xmat, 1)
+    assert np.allclose(now[:, 2], [0.0] * 5 + [0.05] * 5)
+    np.testing.assert_allclose(later[:, 0] - now[:-1, 0], 0.1)  # a rigid translation moves every point alike
+    slip = _slip(model, poses)
+    assert slip["foot_slip_contact_point_m_s"] == pytest.approx(0.1 / DT_S)  # frames 0-4 only, then too high
+    lifted = robot_foot_slip_m_s(CollisionGeometry(model), geom_xpos, geom_xmat, body_xpos, [1], np.full(10, 0.05), DT_S)
+    assert lifted["foot_slip_contact_point_m_s"] == 0.0 and lifted["foot_slip_body_origin_m_s"] == 0.0
+
+
+def test_human_toe_slip_counts_frames_near_the_floor():
+    toe = np.zeros((6, 2, 3))
+    toe[:, 0, 0] = 0.01 * np.arange(6)  # left toe creeps 1 cm per frame on the floor
+    toe[:, 1, 0] = 0.3 * np.arange(6)  # right toe swings fast, 10 cm up
+    toe[:, 1, 2] = 0.1
+    assert human_toe_slip_m_s(toe, 0.0, DT_S) == pytest.approx(0.01 / DT_S)
