@@ -10,10 +10,19 @@ import pytest
 
 from crossbfm.datasets.bvh import load_bvh
 from crossbfm.datasets.robot_motion import read_robot_motion, write_robot_motion
-from crossbfm.errors import InputError
+from crossbfm.errors import ConfigError, InputError
+from crossbfm.retarget.base import IKSettings
 from crossbfm.retarget.compare import joint_mae_rad, read_reference_csv
+from crossbfm.retarget.ground import GroundSettings, analyse_human_ground
 from crossbfm.retarget.retargeter import retarget_clip
-from crossbfm.retarget.targets import compute_scales, robot_ik_points_w, scaled_joint_positions_w
+from crossbfm.retarget.stance import sole_front_point_b
+from crossbfm.retarget.targets import (
+    TargetSettings,
+    build_ik_targets,
+    compute_scales,
+    robot_ik_points_w,
+    scaled_joint_positions_w,
+)
 from crossbfm.robots import compile_robot
 from crossbfm.robots.resolve import ROBOT_PATH_ENV
 
@@ -51,6 +60,8 @@ def test_g1_walk_quality(walk_g1, walk):
     assert m["lowest_point_m"] >= -0.01 and m["penetration_frames_share"] == 0.0
     assert m["floating_frames_share"] <= 0.01
     assert m["foot_skating_m_s"] < 0.1
+    assert 0.0 < m["foot_slip_contact_point_m_s"] <= 2.0 * m["human_toe_slip_m_s"]
+    assert 0.0 < m["foot_slip_body_origin_m_s"] < 0.1
     assert 1.0 <= m["ik_iterations_mean"] <= 4.0
     assert 0.6 < m["scale_leg"] < 0.85  # G1 legs are ~0.62 m, the subject's ~0.86 m
     motion = walk_g1.motion
@@ -79,6 +90,106 @@ def test_joint_mae_against_the_reference_retargeter(lafan_dir, shared, g1):
     assert mae < 0.3  # different retargeters differ (~0.2 rad); an unrelated motion gives > 0.4
     shuffled = joint_mae_rad(result.motion.joint_pos_rad, reference[::-1, 7:][:FRAMES])
     assert shuffled > mae + 0.05
+    # the hand frames bring the wrists towards the other retargeter's
+    pairs = tuple(
+        dataclasses.replace(p, orientation_weight=0.0) if p.human in ("LeftHand", "RightHand") else p
+        for p in g1.config.ik_pairs
+    )
+    without_hands = retarget_clip(human, compile_robot(dataclasses.replace(g1.config, ik_pairs=pairs)))
+    wrists = [i for i, name in enumerate(g1.joint_names) if "wrist" in name]
+    def wrist_mae(motion):
+        return joint_mae_rad(motion.joint_pos_rad[:, wrists], reference[:, 7:][:, wrists])
+    assert wrist_mae(result.motion) < wrist_mae(without_hands.motion) - 0.08
+    assert mae < joint_mae_rad(without_hands.motion.joint_pos_rad, reference[:, 7:])
+
+
+def test_hand_orientation_needs_wrist_joints(walk):
+    t1 = compile_robot("t1")  # T1's hand link is its forearm: no wrist
+    pairs = tuple(
+        dataclasses.replace(p, orientation_weight=0.3) if p.human == "LeftHand" else p for p in t1.config.ik_pairs
+    )
+    robot = compile_robot(dataclasses.replace(t1.config, ik_pairs=pairs))
+    with pytest.raises(ConfigError, match=r"robot 't1'.*LeftHand has an orientation_weight.*no wrist"):
+        retarget_clip(walk.slice_frames(0, 10), robot)
+
+
+def test_per_bone_scales_give_the_robot_its_limb_segments(walk, g1):
+    per_bone, per_limb = compute_scales(walk, g1), compute_scales(walk, g1, "per_limb")
+    assert per_limb.upper_arm == per_limb.forearm == per_limb.arm and per_limb.thigh == per_limb.shin == per_limb.leg
+    robot_points = robot_ik_points_w(g1, g1.standing_qpos)
+    names = walk.skeleton.joint_names
+
+    def segment_m(points, a, b):
+        return np.mean([
+            np.median(np.linalg.norm(points[:, names.index(f"{s}{b}")] - points[:, names.index(f"{s}{a}")], axis=-1))
+            for s in ("Left", "Right")
+        ])
+
+    misses = []
+    for a, b in (("Arm", "ForeArm"), ("ForeArm", "Hand"), ("UpLeg", "Leg"), ("Leg", "Foot")):
+        robot_m = np.mean([np.linalg.norm(robot_points[f"{s}{b}"] - robot_points[f"{s}{a}"]) for s in ("Left", "Right")])
+        assert segment_m(scaled_joint_positions_w(walk, per_bone), a, b) == pytest.approx(robot_m, abs=0.002)
+        misses.append(abs(segment_m(scaled_joint_positions_w(walk, per_limb), a, b) - robot_m))
+    assert max(misses) > 0.01  # G1's upper arm / forearm ratio is not a human's
+
+
+def test_per_bone_scales_cut_the_elbow_error(walk, g1, walk_g1):
+    per_limb = retarget_clip(walk, g1, targets=TargetSettings(bone_scales="per_limb")).metrics
+    assert walk_g1.metrics["key_body_error_elbow_mean_m"] < 0.7 * per_limb["key_body_error_elbow_mean_m"]
+
+
+def _contact_runs(contact: np.ndarray) -> list[np.ndarray]:
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], contact.astype(int), [0]])))
+    return [np.arange(a, b) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+
+
+def test_stance_lock_holds_the_contact_point_and_yaw_and_releases_smoothly(walk, g1):
+    ground = analyse_human_ground(walk, GroundSettings())
+    locked = build_ik_targets(walk, g1, ground)
+    free = build_ik_targets(walk, g1, ground, TargetSettings(stance_foot_lock=False))
+    humans = [p.human for p in g1.config.ik_pairs]
+    forward_b = np.array([1.0, 0.0, 0.0])  # G1's feet face +x in the standing pose
+    for side, name in enumerate(("LeftFoot", "RightFoot")):
+        k = humans.index(name)
+        contact_b = sole_front_point_b(g1, int(g1.ik_body_ids[k])) - g1.ik_offsets_m[k]
+
+        def point_xy(targets):
+            return (targets.pos_w[:, k] + np.einsum("tij,j->ti", targets.rot_w[:, k], contact_b))[:, :2]
+
+        def yaw(targets):
+            forward = np.einsum("tij,j->ti", targets.rot_w[:, k], forward_b)
+            return np.arctan2(forward[:, 1], forward[:, 0])
+
+        runs = [r for r in _contact_runs(ground.foot_contact[:, side]) if len(r) > 3]
+        assert len(runs) >= 3
+        for run in runs:
+            assert np.ptp(point_xy(locked)[run], axis=0).max() < 1e-9
+            assert np.ptp(yaw(locked)[run]) < 1e-9
+        assert max(np.ptp(point_xy(free)[run], axis=0).max() for run in runs) > 0.005  # the human foot rolls
+        # no jump at touchdown or lift-off: per-frame steps stay those of the free targets, plus a fade
+        step = np.linalg.norm(np.diff(locked.pos_w[:, k, :2], axis=0), axis=1)
+        free_step = np.linalg.norm(np.diff(free.pos_w[:, k, :2], axis=0), axis=1)
+        assert step.max() < free_step.max() + 0.01
+        outside = ~ground.foot_contact[:, side]
+        assert np.allclose(locked.pos_w[outside, k], free.pos_w[outside, k], atol=0.05)
+
+
+def test_foot_targets_cut_the_slip(walk, g1, walk_g1):
+    bare = retarget_clip(walk, g1, targets=TargetSettings(foot_clearance=False, stance_foot_lock=False)).metrics
+    m = walk_g1.metrics
+    assert m["foot_slip_contact_point_m_s"] < 0.9 * bare["foot_slip_contact_point_m_s"]
+    assert m["lowest_point_m"] >= -0.01 and m["floating_frames_share"] <= 0.01
+
+
+def test_self_collision_avoidance_removes_self_contacts(walk):
+    t1 = compile_robot("t1")  # its hands brush the trunk on this walk
+    free = retarget_clip(walk, t1).metrics
+    avoiding = retarget_clip(walk, t1, settings=IKSettings(self_collision=True)).metrics
+    assert free["self_contacts_per_frame"] > 0.2
+    assert avoiding["self_contacts_per_frame"] < 0.25 * free["self_contacts_per_frame"]
+    assert avoiding["joint_limit_violations"] == 0 and avoiding["key_body_error_mean_m"] < 0.05
+    with pytest.raises(ConfigError, match="mink-backend option"):
+        retarget_clip(walk.slice_frames(0, 5), t1, backend="placo", settings=IKSettings(self_collision=True))
 
 
 def test_scale_comes_from_limb_lengths(walk, g1):
