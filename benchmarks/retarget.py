@@ -39,11 +39,11 @@ import numpy as np
 from crossbfm.datasets.bvh import load_bvh
 from crossbfm.paths import shared_dir
 from crossbfm.retarget.base import IKSettings
-from crossbfm.retarget.targets import TargetSettings
 from crossbfm.retarget.compare import joint_mae_rad, read_reference_csv
 from crossbfm.retarget.metrics import FLOATING_M, PENETRATION_M
 from crossbfm.retarget.retargeter import retarget_clip
 from crossbfm.retarget.slip import motion_foot_slip_m_s
+from crossbfm.retarget.targets import TargetSettings
 from crossbfm.robots import compile_robot
 from crossbfm.robots.model import RobotModel
 from crossbfm.rotations import matrix_to_quat

@@ -153,10 +153,10 @@ def test_stance_lock_holds_the_contact_point_and_yaw_and_releases_smoothly(walk,
         k = humans.index(name)
         contact_b = sole_front_point_b(g1, int(g1.ik_body_ids[k])) - g1.ik_offsets_m[k]
 
-        def point_xy(targets):
+        def point_xy(targets, k=k, contact_b=contact_b):
             return (targets.pos_w[:, k] + np.einsum("tij,j->ti", targets.rot_w[:, k], contact_b))[:, :2]
 
-        def yaw(targets):
+        def yaw(targets, k=k):
             forward = np.einsum("tij,j->ti", targets.rot_w[:, k], forward_b)
             return np.arctan2(forward[:, 1], forward[:, 0])
 
@@ -294,10 +294,15 @@ def test_stage_runs_every_clip_on_every_robot(tmp_path, shared, monkeypatch):
 
 
 NOT_COMPARABLE = {("berkeley_humanoid", s) for s in ("left_hip_roll", "right_hip_roll", "left_hip_yaw", "right_hip_yaw")} | {
-    ("op3", "left_elbow"), ("op3", "right_elbow")
+    ("op3", f"{side}_{joint}") for side in ("left", "right") for joint in ("elbow", "shoulder_pitch", "shoulder_roll")
 }
 """Berkeley's hip axes are canted 45 degrees between roll and yaw, and OP3's elbow turns about
-the forward axis (a T-pose design): these joints have no single-slot G1 counterpart."""
+the forward axis (a T-pose design): these joints have no single-slot G1 counterpart. OP3's
+shoulder has no yaw joint: with the arm along the pitch axis (sideways) it is at a gimbal point,
+and the IK leaves it on either branch (pitch and roll both turned by about pi, the elbow bent the
+other way, the same elbow and hand positions), decided by millimetres of target: on this dance
+excerpt the right arm takes the other branch from frame ~110 with per-bone scales and the foot
+targets on."""
 
 
 def test_slot_signs_agree_with_g1_on_the_same_clip(lafan_dir, g1, robot_path):

@@ -20,9 +20,12 @@ retargeted clips' self-contacts are, arms against the trunk first), keeping them
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from crossbfm.robots.model import RobotModel
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -54,10 +57,10 @@ LIMB_ROOTS = ("LeftArm", "RightArm", "LeftUpLeg", "RightUpLeg")
 """Human joints whose IK bodies start a limb (its subtree); the bodies in no limb are the trunk."""
 
 
-def self_collision_pairs(robot) -> list[tuple[list[int], list[int]]]:
+def self_collision_pairs(robot: RobotModel) -> list[tuple[list[int], list[int]]]:
     """Collision geom id groups to keep apart: each limb against the trunk and against every other
-    limb except its mirror arm (arms rarely meet; hands against hips and thighs do). ``robot`` is a
-    :class:`crossbfm.robots.model.RobotModel`; limbs are the subtrees of the :data:`LIMB_ROOTS` IK bodies."""
+    limb except its mirror arm (arms rarely meet; hands against hips and thighs do); limbs are the
+    subtrees of the :data:`LIMB_ROOTS` IK bodies."""
     model = robot.model
     humans = [p.human for p in robot.config.ik_pairs]
     geometry = robot.collision

@@ -16,9 +16,14 @@ Each figure is the mean over the qualifying (foot, frame) pairs of both feet; 0 
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from crossbfm.robots.geometry import CollisionGeometry
+
+if TYPE_CHECKING:
+    from crossbfm.robots.model import RobotModel
 
 NEAR_FLOOR_M = 0.02
 _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _MESH = 2, 3, 4, 5, 6, 7
@@ -49,6 +54,11 @@ def lowest_local_points(geometry: CollisionGeometry, k: int, row: np.ndarray) ->
     return None
 
 
+def has_collision_geometry(geometry: CollisionGeometry, body: int) -> bool:
+    """Whether ``body`` has a collision geom with a lowest point (not a plane)."""
+    return any(geometry.geom_body[k] == body and geometry.types[k] != 0 for k in range(len(geometry.geom_ids)))
+
+
 def lowest_material_points_w(
     geometry: CollisionGeometry, geom_xpos: np.ndarray, geom_xmat: np.ndarray, body: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -76,7 +86,7 @@ def lowest_material_points_w(
         lower = z < best_z
         best_z[lower], best_geom[lower], best_local[lower] = z[lower], g, local[lower]
     if not np.isfinite(best_z).all():
-        raise ValueError(f"body {body} has no collision geom with a lowest point")
+        raise ValueError(f"body {body} has no collision geom with a lowest point (see has_collision_geometry)")
     frames = np.arange(num_frames)
     rot = geom_xmat[frames, best_geom].reshape(-1, 3, 3)
     now = geom_xpos[frames, best_geom] + np.einsum("tij,tj->ti", rot, best_local)
@@ -110,6 +120,8 @@ def robot_foot_slip_m_s(
     """
     origin_steps, origin_keep, point_steps, point_keep = [], [], [], []
     for body in foot_bodies:
+        if not has_collision_geometry(geometry, body):
+            continue  # a foot without collision geoms cannot touch the floor
         now, later = lowest_material_points_w(geometry, geom_xpos, geom_xmat, body)
         low_now = now[:, 2] + ground_shift_m
         near = low_now <= near_floor_m
@@ -134,8 +146,8 @@ def human_toe_slip_m_s(toe_pos_w: np.ndarray, floor_z_m: float, dt_s: float, nea
     return _mean_speed([steps[:, 0], steps[:, 1]], [near[:-1, 0] & near[1:, 0], near[:-1, 1] & near[1:, 1]], dt_s)
 
 
-def motion_foot_slip_m_s(robot, qpos: np.ndarray, dt_s: float, lowest_point_m: np.ndarray | None = None) -> dict[str, float]:
-    """Slip (a) and (b) of a robot motion ``qpos`` ``(T, nq)`` (a :class:`RobotModel`'s), as it
+def motion_foot_slip_m_s(robot: RobotModel, qpos: np.ndarray, dt_s: float, lowest_point_m: np.ndarray | None = None) -> dict[str, float]:
+    """Slip (a) and (b) of a robot motion ``qpos`` ``(T, nq)``, as it
     stands or moved vertically so that its lowest collision point is at ``lowest_point_m`` ``(T,)``."""
     import mujoco
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from crossbfm.errors import ConfigError
 from crossbfm.retarget.slip import lowest_local_points
 from crossbfm.robots.model import RobotModel
 
@@ -56,11 +57,19 @@ def sole_front_point_b(robot: RobotModel, body: int) -> np.ndarray:
             if point @ direction > best_score:
                 best, best_score = point, point @ direction
         if best is None:
-            raise ValueError(f"robot {robot.name!r}: foot body {robot.model.body(body).name!r} has no collision geom")
+            raise _no_foot_geometry(robot, body)
         points.append(best)
     centre_w = np.mean(points, axis=0)
     rot_b = data.xmat[body].reshape(3, 3)
     return rot_b.T @ (centre_w - data.xpos[body])
+
+
+def _no_foot_geometry(robot: RobotModel, body: int) -> ConfigError:
+    return ConfigError(
+        f"robot {robot.name!r} ({robot.config.source}): foot body {robot.model.body(body).name!r} has no collision "
+        "geom, which the foot targets need (its sole); add one to the model, or turn off "
+        "retarget.foot_clearance and retarget.stance_foot_lock"
+    )
 
 
 def _foot_geometry_b(robot: RobotModel, data, body: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
@@ -105,7 +114,7 @@ def follow_foot_clearance(
     for side, k in feet:
         foot = _foot_geometry_b(robot, data, int(robot.ik_body_ids[k]))
         if not foot:
-            raise ValueError(f"robot {robot.name!r}: foot body {robot.config.ik_pairs[k].point.body!r} has no collision geom")
+            raise _no_foot_geometry(robot, int(robot.ik_body_ids[k]))
         offsets[side] = _lowest_offset_z(robot, foot, robot.ik_offsets_m[k], rot_w[:, k])
     if not feet:
         return pos_w
