@@ -328,3 +328,12 @@ def test_slot_signs_agree_with_g1_on_the_same_clip(lafan_dir, g1, robot_path):
             assert correlation > 0.0, (name, slot, correlation)
             correlations.append(correlation)
         assert len(correlations) >= 5 and np.median(correlations) > 0.8, (name, correlations)
+
+
+def test_stage_refuses_self_collision_without_mink():
+    from crossbfm.stages.retarget import RetargetParams, RetargetStage
+
+    with pytest.raises(ConfigError, match="retarget.self_collision needs backend 'mink', got 'placo'"):
+        RetargetStage()._robots(RetargetParams(robots=("g1",), backend="placo", self_collision=True))
+    with pytest.raises(ConfigError, match="lock_release_s must be > 0"):
+        RetargetStage()._robots(RetargetParams(robots=("g1",), lock_release_s=0.0))
