@@ -57,10 +57,14 @@ LIMB_ROOTS = ("LeftArm", "RightArm", "LeftUpLeg", "RightUpLeg")
 """Human joints whose IK bodies start a limb (its subtree); the bodies in no limb are the trunk."""
 
 
-def self_collision_pairs(robot: RobotModel) -> list[tuple[list[int], list[int]]]:
-    """Collision geom id groups to keep apart: each limb against the trunk and against every other
-    limb except its mirror arm (arms rarely meet; hands against hips and thighs do); limbs are the
-    subtrees of the :data:`LIMB_ROOTS` IK bodies."""
+def self_collision_pairs(robot: RobotModel, clearance_m: float) -> list[tuple[list[int], list[int]]]:
+    """Collision geom pairs to keep apart, each as ``([geom], [geom])``: every limb's geoms against
+    the trunk's and against every other limb's except its mirror arm (arms rarely meet; hands
+    against hips and thighs do). Limbs are the subtrees of the :data:`LIMB_ROOTS` IK bodies. Pairs
+    closer than ``clearance_m`` in the standing pose are left out: they touch by design (a thigh
+    link against the pelvis) and a limit on them would only stiffen the joint between them."""
+    import mujoco
+
     model = robot.model
     humans = [p.human for p in robot.config.ik_pairs]
     geometry = robot.collision
@@ -73,18 +77,28 @@ def self_collision_pairs(robot: RobotModel) -> list[tuple[list[int], list[int]]]
         return False
 
     limbs = {
-        name: [int(g) for k, g in enumerate(geometry.geom_ids) if in_subtree(int(geometry.geom_body[k]), int(robot.ik_body_ids[humans.index(name)]))]
+        name: [
+            int(g)
+            for k, g in enumerate(geometry.geom_ids)
+            if in_subtree(int(geometry.geom_body[k]), int(robot.ik_body_ids[humans.index(name)]))
+        ]
         for name in LIMB_ROOTS
         if name in humans
     }
     limb_geoms = {g for geoms in limbs.values() for g in geoms}
     trunk = [int(g) for g in geometry.geom_ids if int(g) not in limb_geoms]
     names = list(limbs)
-    pairs = [(limbs[name], trunk) for name in names]
-    pairs += [
-        (limbs[a], limbs[b])
-        for i, a in enumerate(names)
-        for b in names[i + 1 :]
-        if {a, b} != {"LeftArm", "RightArm"}
+    groups = [(limbs[name], trunk) for name in names]
+    groups += [(limbs[a], limbs[b]) for i, a in enumerate(names) for b in names[i + 1 :] if {a, b} != {"LeftArm", "RightArm"}]
+    data = mujoco.MjData(model)
+    data.qpos[:] = robot.standing_qpos
+    mujoco.mj_kinematics(model, data)
+    fromto = np.zeros(6)
+    horizon_m = clearance_m + 0.05
+    return [
+        ([a], [b])
+        for group_a, group_b in groups
+        for a in group_a
+        for b in group_b
+        if mujoco.mj_geomDistance(model, data, a, b, horizon_m, fromto) > clearance_m
     ]
-    return [(a, b) for a, b in pairs if a and b]

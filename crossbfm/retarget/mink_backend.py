@@ -92,7 +92,7 @@ class MinkBackend:
             self.position_limits.append(
                 mink.CollisionAvoidanceLimit(
                     robot.model,
-                    self_collision_pairs(robot),
+                    self_collision_pairs(robot, settings.self_collision_distance_m),
                     minimum_distance_from_collisions=settings.self_collision_distance_m,
                     collision_detection_distance=settings.self_collision_distance_m + 0.02,
                 )
