@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from crossbfm.errors import CrossBFMError
+from crossbfm.errors import ConfigError, CrossBFMError
 from crossbfm.retarget.base import IKSettings
 from crossbfm.robots.model import RobotModel
 from crossbfm.robots.resolve import robot_spec
@@ -54,6 +54,11 @@ class PlacoBackend:
     def __init__(self, robot: RobotModel, settings: IKSettings, dt_s: float) -> None:
         import placo
 
+        if settings.self_collision:
+            raise ConfigError(
+                f"robot {robot.name!r}: self-collision avoidance is a mink-backend option; "
+                "use backend 'mink' or self_collision = false"
+            )
         self.robot, self.settings, self.dt_s = robot, settings, dt_s
         suffix, text, frames = _kinematic_model(robot)
         flags = placo.Flags.ignore_collisions | (placo.Flags.mjcf if suffix == ".xml" else 0)
