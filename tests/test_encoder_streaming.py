@@ -11,36 +11,69 @@ from crossbfm.encoder import CrossEmbodimentEncoder, EncoderConfig, StreamingEnc
 torch.set_num_threads(1)
 
 
-@pytest.fixture(scope="module")
-def model() -> CrossEmbodimentEncoder:
+def paper_size(positions: str) -> CrossEmbodimentEncoder:
     torch.manual_seed(0)
-    return CrossEmbodimentEncoder(EncoderConfig()).eval()  # H = 256, the deployed size
+    return CrossEmbodimentEncoder(EncoderConfig(positions=positions)).eval()  # H = 256, the deployed size
 
 
-def test_streaming_equals_batch_across_context_resets_for_several_streams(model):
+@pytest.fixture(scope="module")
+def rotary() -> CrossEmbodimentEncoder:
+    return paper_size("rotary")
+
+
+@pytest.fixture(scope="module")
+def absolute() -> CrossEmbodimentEncoder:
+    return paper_size("absolute")
+
+
+def test_sliding_stream_equals_batch_for_several_streams_with_no_reset(rotary):
     rng = np.random.default_rng(0)
-    clips = rng.normal(size=(2, 150, 163)).astype(np.float32)  # 150 frames = 2 resets at context 64
-    batch = np.stack([encode_sequence(model, clip, context_frames=64) for clip in clips])
-    stream = StreamingEncoder(model, context_frames=64, streams=2)
-    online = np.stack([stream.step(clips[:, t]) for t in range(150)], axis=1)
+    clips = rng.normal(size=(2, 300, 163)).astype(np.float32)  # past one output block (128) of batch inference
+    batch = np.stack([encode_sequence(rotary, clip, context_frames=16) for clip in clips])
+    stream = StreamingEncoder(rotary, context_frames=16, streams=2)
+    online = np.stack([stream.step(clips[:, t]) for t in range(300)], axis=1)
     np.testing.assert_allclose(online, batch, atol=2e-4, rtol=0)
-    assert stream.frames_seen == 150
-    # the first chunk is the plain forward pass over the history so far
+    assert stream.frames_seen == 300
+    # the whole clip in one pass with a 16-frame attention window: the same latents
     with torch.no_grad():
-        direct = model(torch.from_numpy(clips[:, :64])).numpy()
-    np.testing.assert_allclose(batch[:, :64], direct, atol=2e-4, rtol=0)
-    # a reset starts a new clip: the same frames give the same latents again
+        direct = rotary(torch.from_numpy(clips[:, :200]), attention_window=16).numpy()
+    np.testing.assert_allclose(batch[:, :200], direct, atol=2e-4, rtol=0)
+    # no reset: frame 16 (a chunk start of the restarting policy) still sees frames 1..15
+    changed = clips[0].copy()
+    changed[10] += 3.0
+    moved = encode_sequence(rotary, changed, context_frames=16)
+    assert np.abs(moved[16] - batch[0, 16]).max() > 1e-3
+    # the receptive field is layers * (context - 1) = 60 frames: frame 71 no longer depends on frame 10
+    np.testing.assert_allclose(moved[71:], batch[0, 71:], atol=1e-5, rtol=0)
+    assert np.abs(moved[70] - batch[0, 70]).max() > 1e-6
     stream.reset()
     again = np.stack([stream.step(clips[:, t]) for t in range(5)], axis=1)
     np.testing.assert_allclose(again, online[:, :5], atol=1e-6, rtol=0)
 
 
-def test_batch_encoding_does_not_depend_on_how_chunks_are_grouped(model):
-    clip = np.random.default_rng(1).normal(size=(200, 163)).astype(np.float32)
-    a = encode_sequence(model, clip, context_frames=64, chunk_batch=1)
-    b = encode_sequence(model, clip, context_frames=64, chunk_batch=8)
+def test_restarting_stream_equals_batch_across_context_resets(absolute):
+    rng = np.random.default_rng(0)
+    clips = rng.normal(size=(2, 150, 163)).astype(np.float32)  # 150 frames = 2 resets at context 64
+    batch = np.stack([encode_sequence(absolute, clip, context_frames=64) for clip in clips])
+    stream = StreamingEncoder(absolute, context_frames=64, streams=2)
+    online = np.stack([stream.step(clips[:, t]) for t in range(150)], axis=1)
+    np.testing.assert_allclose(online, batch, atol=2e-4, rtol=0)
+    with torch.no_grad():  # the first chunk is the plain forward pass over the history so far
+        direct = absolute(torch.from_numpy(clips[:, :64])).numpy()
+    np.testing.assert_allclose(batch[:, :64], direct, atol=2e-4, rtol=0)
+    # a chunk start sees no history: frame 64 equals frame 0 given the same input
+    restarted = encode_sequence(absolute, np.concatenate([clips[0, :64], clips[0, :64]]), context_frames=64)
+    np.testing.assert_allclose(restarted[64:], restarted[:64], atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("positions", ["rotary", "absolute"])
+def test_batch_encoding_does_not_depend_on_how_chunks_are_grouped(positions, rotary, absolute):
+    model = rotary if positions == "rotary" else absolute
+    clip = np.random.default_rng(1).normal(size=(300, 163)).astype(np.float32)  # 2 blocks at context 16
+    a = encode_sequence(model, clip, context_frames=16, chunk_batch=1)
+    b = encode_sequence(model, clip, context_frames=16, chunk_batch=64)
     np.testing.assert_allclose(a, b, atol=1e-5, rtol=0)
-    assert a.shape == (200, 256) and np.allclose(np.linalg.norm(a, axis=1), 16.0, atol=1e-4)
+    assert a.shape == (300, 256) and np.allclose(np.linalg.norm(a, axis=1), 16.0, atol=1e-4)
 
 
 def test_bidirectional_encoder_cannot_stream():
