@@ -1,13 +1,20 @@
-"""Encoder benchmark: training throughput, model FLOPs utilisation, streaming latency, paper budget.
+"""Encoder benchmark: training throughput, model FLOPs utilisation, streaming latency, paper budget, context.
 
-    python benchmarks/encoder.py [--robots 3] [--steps 6] [--json FILE]
+    python benchmarks/encoder.py [--robots 3] [--steps 6] [--workspace WS [--epochs 20]] [--json FILE]
 
 * training throughput: optimisation steps of the paper's batch (22 windows x R robots x 64 frames,
   H = 256) on the synthetic corpus, reported as windows/s (window indices) and robot-windows/s;
 * MFU: the model FLOPs of those steps per second (analytic count: 2 FLOPs per multiply-add of every
   matmul, attention scores and mixing over the full window, backward = 2 x forward) against the
   machine's own measured fp32 matmul FLOP/s on the same device and threads;
-* streaming latency per frame on one CPU core (target < 1 ms), one stream and R streams at once;
+* streaming latency per frame on one CPU core (issue 18 target < 0.5 ms), one stream and R
+  streams at once, for the sliding rotary encoder (after) and the restarting absolute one (before),
+  timed in CPU time of the stepping thread (robust to other load on a shared machine);
+* with ``--workspace`` (a workspace built by ``pipeline run --until label`` on the embedded
+  default): the unified encoder trained ``--epochs`` epochs (the stage's defaults otherwise) with
+  absolute positions and restarting context (before) and with rotary positions and a sliding
+  window (after), on the same corpus in one run: validation alignment and the cosine to z* by
+  position in the 64-frame window (the restarting encoder's chunk start is position 0);
 * the paper's 400-epoch budget on LAFAN1 (496,672 frames, one epoch = 7,760 windows x R robots)
   at the measured step time.
 """
@@ -15,8 +22,10 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
+import tempfile
 import time
 from pathlib import Path
 
@@ -31,7 +40,7 @@ from crossbfm.encoder.train import TrainConfig, resolve_device, train_epoch
 
 LAFAN_FRAMES = 496_672
 PAPER_EPOCHS = 400
-STREAM_TARGET_MS = 1.0
+STREAM_TARGET_MS = 0.5
 
 
 def forward_flops_per_window(config: EncoderConfig, frames: int) -> float:
@@ -78,28 +87,100 @@ def training_step_s(robots: int, steps: int, device: torch.device) -> float:
     return (time.perf_counter() - start) / len(batches[1:])
 
 
-def streaming_ms(streams: int, frames: int = 512) -> tuple[float, float]:
-    """Median and 90th-percentile milliseconds per step on one CPU thread."""
+def streaming_ms(streams: int, positions: str = "rotary", frames: int = 512) -> tuple[float, float]:
+    """Median and 90th-percentile CPU milliseconds per step on one thread."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    encoder = StreamingEncoder(CrossEmbodimentEncoder(EncoderConfig()), context_frames=64, streams=streams)
+    model = CrossEmbodimentEncoder(EncoderConfig(positions=positions))
+    encoder = StreamingEncoder(model, context_frames=64, streams=streams)
     x = np.random.default_rng(0).normal(size=(frames + 64, streams, 163)).astype(np.float32)
     for frame in x[:64]:
         encoder.step(frame)
     times = []
     for frame in x[64:]:
-        start = time.perf_counter()
+        start = time.thread_time()
         encoder.step(frame)
-        times.append(time.perf_counter() - start)
+        times.append(time.thread_time() - start)
     torch.set_num_threads(threads)
     return 1e3 * float(np.median(times)), 1e3 * float(np.percentile(times, 90))
+
+
+def context_comparison(workspace: Path, epochs: int) -> dict[str, dict]:
+    """Before (absolute, restarting) and after (rotary, sliding) on a built default workspace."""
+    from crossbfm.determinism import DeterministicTorch
+    from crossbfm.encoder.metrics import cosine_by_window_position, latent_metrics, predict_clips, summarise
+    from crossbfm.encoder.train import train_encoder
+    from crossbfm.pipeline import open_pipeline
+    from crossbfm.pipeline.stage import StageContext
+    from crossbfm.stages.encoder import EncoderParams, encoder_configs, load_corpus
+
+    pipeline = open_pipeline(workspace)
+    inputs = {name: pipeline.entry(name) for name in ("ingest", "align", "label")}
+    missing = [name for name, entry in inputs.items() if entry is None]
+    if missing:
+        raise SystemExit(f"{workspace}: stages {missing} are not built; run pipeline run --until label -w {workspace}")
+    params = EncoderParams(epochs=epochs, validate_every_epochs=epochs)
+    robots = sorted({n.rpartition("__")[2] for n in inputs["align"].unit_names})
+    corpus, _ = load_corpus(StageContext(params=params, inputs=inputs, workspace=workspace), robots)
+    base, train_config = encoder_configs(params)
+    clips = corpus.validation_clips
+    labels = np.concatenate([corpus.labels[c] for c in clips])
+    lengths = [corpus.clip_frames(c) for c in clips]
+    out = {}
+    for name, positions in (("before", "absolute"), ("after", "rotary")):
+        config = dataclasses.replace(base, positions=positions)
+        start = time.perf_counter()
+        with tempfile.TemporaryDirectory() as run_dir, DeterministicTorch(params.threads):
+            model = train_encoder(
+                corpus, config, train_config, Path(run_dir), train_robots=robots, eval_robots=robots, progress=True
+            ).model
+            predictions = predict_clips(model, corpus, clips, robots, context_frames=params.context_frames)
+        by_position = np.mean(
+            [cosine_by_window_position(predictions[r], labels, lengths, params.context_frames) for r in robots], axis=0
+        )
+        out[name] = {
+            "positions": positions,
+            "train_s": time.perf_counter() - start,
+            **summarise(latent_metrics(predictions, labels, seed=params.seed)),
+            "cosine_by_position": by_position.tolist(),
+        }
+    return out
+
+
+def print_context(context: dict[str, dict], epochs: int) -> None:
+    table = Table(title=f"context on the embedded default (unified encoder, {epochs} epochs each, validation clips)")
+    for column in ("measure", "before: absolute, restarting", "after: rotary, sliding", "after - before"):
+        table.add_column(column)
+    before, after = context["before"], context["after"]
+    rows = [
+        ("validation alignment", before["alignment_mean"], after["alignment_mean"]),
+        ("cross-robot agreement", before["agreement_mean"], after["agreement_mean"]),
+        ("cosine at window position 0", before["cosine_by_position"][0], after["cosine_by_position"][0]),
+        (
+            "cosine, positions 1-63 (mean)",
+            np.mean(before["cosine_by_position"][1:]),
+            np.mean(after["cosine_by_position"][1:]),
+        ),
+        ("cosine, lowest position", min(before["cosine_by_position"]), min(after["cosine_by_position"])),
+    ]
+    for name, b, a in rows:
+        table.add_row(name, f"{b:.4f}", f"{a:.4f}", f"{a - b:+.4f}")
+    Console().print(table)
+    cells = " ".join(
+        f"{i}:{b:.2f}/{a:.2f}"
+        for i, (b, a) in enumerate(zip(before["cosine_by_position"], after["cosine_by_position"], strict=True))
+        if i < 4 or i % 16 == 15
+    )
+    Console().print(f"cosine by position, before/after: {cells}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--robots", type=int, default=3)
     parser.add_argument("--steps", type=int, default=6)
+    parser.add_argument("--workspace", type=Path, default=None, help="built default workspace: context before/after")
+    parser.add_argument("--epochs", type=int, default=20, help="training epochs of each encoder with --workspace")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 
@@ -110,6 +191,7 @@ def main() -> None:
     achieved = flops_step / step_s
     stream_one, stream_one_p90 = streaming_ms(1)
     stream_many, _ = streaming_ms(args.robots)
+    restarting_one, _ = streaming_ms(1, "absolute")
     steps_per_epoch = math.ceil(LAFAN_FRAMES // 64 / 22)
     paper_h = PAPER_EPOCHS * steps_per_epoch * step_s / 3600
 
@@ -127,6 +209,7 @@ def main() -> None:
         "stream_ms_p90_1_stream": stream_one_p90,
         f"stream_ms_per_step_{args.robots}_streams": stream_many,
         "stream_ms_per_robot_frame": stream_many / args.robots,
+        "stream_ms_per_frame_1_stream_absolute_restarting": restarting_one,
         "paper_budget_steps": PAPER_EPOCHS * steps_per_epoch,
         "paper_budget_hours": paper_h,
     }
@@ -138,10 +221,10 @@ def main() -> None:
         "model FLOP/s (train)", f"{achieved / 1e9:.1f} G", f"matmul {peak / 1e9:.1f} G", f"MFU {achieved / peak:.2f}"
     )
     table.add_row(
-        "stream ms/frame, 1 core",
+        "stream CPU ms/frame, 1 core, rotary sliding",
         f"{stream_one:.3f} (p90 {stream_one_p90:.3f})",
-        f"{STREAM_TARGET_MS} ms",
-        f"{stream_one / STREAM_TARGET_MS:.2f}",
+        f"{STREAM_TARGET_MS} ms; absolute restarting {restarting_one:.3f}",
+        f"{stream_one / STREAM_TARGET_MS:.2f}; {stream_one / restarting_one:.2f}",
     )
     table.add_row(
         f"stream ms/robot-frame, {args.robots} streams",
@@ -151,6 +234,10 @@ def main() -> None:
     )
     table.add_row("paper 400 epochs LAFAN1", f"{paper_h:.1f} h", f"{PAPER_EPOCHS * steps_per_epoch} steps", "")
     Console().print(table)
+    if args.workspace is not None:
+        figures["context"] = context_comparison(args.workspace, args.epochs)
+        figures["context_epochs"] = args.epochs
+        print_context(figures["context"], args.epochs)
     if args.json is not None:
         args.json.write_text(json.dumps(figures, indent=1, sort_keys=True) + "\n")
 

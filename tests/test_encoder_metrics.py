@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from crossbfm.encoder import latent_metrics, mean_cosine
+from crossbfm.encoder.metrics import cosine_by_window_position
 
 
 def sphere(rng, n):
@@ -34,3 +36,15 @@ def test_random_baseline_keeps_the_label_distribution():
     assert abs(tables["agreement_random"]["a|b"] - expected) < 0.02
     assert tables["alignment_random"] == latent_metrics({"a": labels, "b": labels}, labels, seed=3)["alignment_random"]
     assert mean_cosine(labels, 3 * labels) == 1.0
+
+
+def test_cosine_by_window_position_counts_from_each_clip_start():
+    rng = np.random.default_rng(2)
+    labels = sphere(rng, 50)  # two clips of 30 and 20 frames
+    predictions = labels.copy()
+    predictions[[0, 10, 20, 30, 40]] *= -1  # window starts (context 10) of both clips are wrong
+    by_position = cosine_by_window_position(predictions, labels, [30, 20], 10)
+    assert by_position.shape == (10,)
+    np.testing.assert_allclose(by_position, [-1.0] + [1.0] * 9, atol=1e-12)
+    with pytest.raises(ValueError, match="do not cover every position"):
+        cosine_by_window_position(labels[:5], labels[:5], [5], 10)

@@ -3,6 +3,8 @@
 * alignment[robot]: mean cosine between the robot's predicted latent and the G1 label z*, over
   every frame of the validation clips.
 * agreement[a|b]: mean cosine between robots a's and b's predictions on the same frame.
+* cosine by window position: alignment of the frames at index ``t mod C`` of their clip, where a
+  restarting encoder begins a new context every ``C`` frames (flat for a sliding one).
 * the same figures for the random-latent baseline, a predictor that ignores its input and outputs
   the label of a uniformly drawn validation frame (seeded): it keeps the label distribution, so
   its alignment is the chance level of that distribution rather than the 0 of isotropic noise.
@@ -20,12 +22,16 @@ from crossbfm.encoder.model import CrossEmbodimentEncoder
 from crossbfm.encoder.streaming import encode_sequence
 
 
-def mean_cosine(a: np.ndarray, b: np.ndarray) -> float:
-    """Mean over rows of ``cos(a_i, b_i)``; ``a``, ``b`` are ``(N, d)``."""
+def row_cosines(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(N,)`` float64 ``cos(a_i, b_i)``; ``a``, ``b`` are ``(N, d)``."""
     a64, b64 = a.astype(np.float64), b.astype(np.float64)
     dots = np.einsum("nd,nd->n", a64, b64)
-    norms = np.linalg.norm(a64, axis=1) * np.linalg.norm(b64, axis=1)
-    return float(np.mean(dots / np.maximum(norms, 1e-12)))
+    return dots / np.maximum(np.linalg.norm(a64, axis=1) * np.linalg.norm(b64, axis=1), 1e-12)
+
+
+def mean_cosine(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean over rows of ``cos(a_i, b_i)``; ``a``, ``b`` are ``(N, d)``."""
+    return float(np.mean(row_cosines(a, b)))
 
 
 def pair_name(a: str, b: str) -> str:
@@ -48,6 +54,24 @@ def predict_clips(
         )
         for robot in robots
     }
+
+
+def cosine_by_window_position(
+    predictions: np.ndarray, labels: np.ndarray, clip_frames: Sequence[int], context_frames: int
+) -> np.ndarray:
+    """``(context_frames,)`` mean cosine to the labels of the frames at each index ``t mod context_frames``.
+
+    ``predictions`` and ``labels`` are ``(N, d)``, clips concatenated in order with the lengths
+    ``clip_frames`` (as :func:`predict_clips` returns them); ``t`` counts from each clip's start.
+    """
+    if sum(clip_frames) != len(predictions) or len(predictions) != len(labels):
+        raise ValueError(f"{len(predictions)} predictions, {len(labels)} labels, clips of {sum(clip_frames)} frames")
+    cosine = row_cosines(predictions, labels)
+    position = np.concatenate([np.arange(n) % context_frames for n in clip_frames])
+    counts = np.bincount(position, minlength=context_frames)
+    if not counts.all():
+        raise ValueError(f"clips of {list(clip_frames)} frames do not cover every position of {context_frames}")
+    return np.bincount(position, weights=cosine, minlength=context_frames) / counts
 
 
 def latent_metrics(
