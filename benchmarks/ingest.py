@@ -9,6 +9,12 @@ the PyPI ``bvh`` package (0.3) doing the same parse: building its tree and turni
 values into a float array (it does no FK, so the ratio is generous to it). Targets (issue 3):
 parse + FK >= 100k frames/s per core and >= 5x the ``bvh`` package. The machine's load average
 is printed because timings on a shared machine move with it.
+
+MCAP write (issue 18: >= 80 % of raw mcap speed, one message per frame) is set against two runs of
+the ``mcap`` package's own ``Writer`` on the same protobuf payload bytes, chunk size and zstd
+compression: one ``add_message`` per frame (the toolkit's write path before issue 18, less its
+encoding), and "raw mcap", the same bytes in messages of one chunk each, the package's byte rate
+once no per-message work is left (compression, CRC and file writes).
 """
 
 from __future__ import annotations
@@ -47,14 +53,51 @@ def _bvh_package_parse(raw: bytes) -> np.ndarray:
     return np.array(bvh.Bvh(raw.decode()).frames, dtype=np.float64)
 
 
+def _frame_payloads(motion) -> list[bytes]:
+    """The protobuf payload of every frame, as :func:`write_human_motion` encodes them."""
+    from crossbfm.datasets.human_mcap import HUMAN_FRAME, frame_arrays
+    from crossbfm.datasets.mcap_file import MESSAGE_HEADER, message_records
+    from crossbfm.datasets.mcap_schema import encode_table
+
+    count = motion.num_frames
+    blocks = encode_table(HUMAN_FRAME, count, frame_arrays(motion))
+    records, lengths = message_records(1, np.arange(count), np.arange(count), blocks)
+    ends = np.cumsum(lengths)
+    return [
+        records[end - n + MESSAGE_HEADER.itemsize : end] for end, n in zip(ends.tolist(), lengths.tolist(), strict=True)
+    ]
+
+
+def _mcap_package_write(path: Path, payloads: list[bytes], per_frame: bool) -> None:
+    """The ``mcap`` package's Writer on the same bytes: one message per frame, or one per chunk (raw)."""
+    from mcap.writer import CompressionType, Writer
+
+    from crossbfm.datasets.human_mcap import HUMAN_FRAME
+    from crossbfm.datasets.mcap_io import DEFAULT_CHUNK_SIZE
+
+    with open(path, "wb") as stream:
+        writer = Writer(stream, chunk_size=DEFAULT_CHUNK_SIZE, compression=CompressionType.ZSTD)
+        writer.start(profile="crossbfm", library="crossbfm")
+        schema = writer.register_schema(name=HUMAN_FRAME.full_name, encoding="protobuf", data=HUMAN_FRAME.schema_bytes)
+        channel = writer.register_channel(topic="/human/motion", message_encoding="protobuf", schema_id=schema)
+        if per_frame:
+            messages = payloads
+        else:
+            blob = b"".join(payloads)
+            messages = [blob[i : i + DEFAULT_CHUNK_SIZE] for i in range(0, len(blob), DEFAULT_CHUNK_SIZE)]
+        for i, data in enumerate(messages):
+            writer.add_message(channel_id=channel, log_time=i, data=data, publish_time=i, sequence=i)
+        writer.finish()
+
+
 def run(folder: Path, repeat: int) -> dict:
     files = sorted(folder.glob("*.bvh"))
     if not files:
         raise SystemExit(f"no BVH files in {folder}")
-    steps = ("parse", "fk", "mcap_write", "bvh_package_parse")
+    steps = ("parse", "fk", "mcap_write", "mcap_package_per_frame", "mcap_package_raw", "bvh_package_parse")
     wall = dict.fromkeys(steps, 0.0)
     cpu = dict.fromkeys(steps, 0.0)
-    frames = 0
+    frames = payload_bytes = 0
     with tempfile.TemporaryDirectory() as tmp:
         for path in files:
             raw = path.read_bytes()
@@ -66,6 +109,12 @@ def run(folder: Path, repeat: int) -> dict:
             )
             target = Path(tmp) / "human.mcap"
             *timings["mcap_write"], _ = _best(lambda m=motion, i=info, t=target: write_human_motion(t, m, i), repeat)
+            payloads = _frame_payloads(motion)
+            for step, per_frame in (("mcap_package_per_frame", True), ("mcap_package_raw", False)):
+                *timings[step], _ = _best(
+                    lambda p=payloads, f=per_frame, t=Path(tmp) / "peer.mcap": _mcap_package_write(t, p, f), repeat
+                )
+            payload_bytes += sum(len(p) for p in payloads)
             *timings["bvh_package_parse"], peer = _best(lambda raw=raw: _bvh_package_parse(raw), repeat)
             assert np.allclose(peer, parsed.values), path  # both parsed the same numbers
             for step, (w, c) in timings.items():
@@ -80,6 +129,9 @@ def run(folder: Path, repeat: int) -> dict:
         return out
 
     fps_cpu, fps_wall = rates(cpu), rates(wall)
+    megabytes_per_cpu_s = {
+        k: payload_bytes / 1e6 / cpu[k] for k in ("mcap_write", "mcap_package_per_frame", "mcap_package_raw")
+    }
     return {
         "clips": len(files),
         "frames": frames,
@@ -90,6 +142,10 @@ def run(folder: Path, repeat: int) -> dict:
         "wall_seconds": wall,
         "frames_per_cpu_s": fps_cpu,
         "frames_per_wall_s": fps_wall,
+        "payload_megabytes": payload_bytes / 1e6,
+        "payload_megabytes_per_cpu_s": megabytes_per_cpu_s,
+        "ratio_mcap_write_vs_raw_mcap": fps_cpu["mcap_write"] / fps_cpu["mcap_package_raw"],
+        "ratio_mcap_write_vs_mcap_per_frame": fps_cpu["mcap_write"] / fps_cpu["mcap_package_per_frame"],
         "ratio_parse_fk_vs_bvh_package": fps_cpu["parse_fk"] / fps_cpu["bvh_package_parse"],
         "ratio_parse_vs_bvh_package": fps_cpu["parse"] / fps_cpu["bvh_package_parse"],
         "lafan1_full_parse_fk_mcap_s_on_2_cores": LAFAN1_TOTAL_FRAMES / (2 * fps_cpu["parse_fk_mcap"]),
@@ -112,13 +168,21 @@ def print_table(result: dict) -> None:
         ("crossbfm parse", "parse"),
         ("crossbfm FK (Euler -> quats, Z-up world)", "fk"),
         ("crossbfm parse + FK", "parse_fk"),
-        ("crossbfm MCAP write", "mcap_write"),
+        ("crossbfm MCAP write (one message per frame)", "mcap_write"),
+        ("mcap Writer, add_message per frame (before)", "mcap_package_per_frame"),
+        ("mcap Writer, raw: one message per chunk (peer)", "mcap_package_raw"),
         ("crossbfm parse + FK + MCAP", "parse_fk_mcap"),
         ("bvh 0.3 parse (peer)", "bvh_package_parse"),
     ]
     for name, key in rows:
         table.add_row(name, f"{fps[key]:,.0f}", f"{fps[key] / peer:.1f}x", f"{fps_wall[key]:,.0f}")
     Console().print(table)
+    mb = result["payload_megabytes_per_cpu_s"]
+    Console().print(
+        f"MCAP payload MB/CPU s: crossbfm {mb['mcap_write']:.0f}, mcap per frame {mb['mcap_package_per_frame']:.0f}, "
+        f"raw mcap {mb['mcap_package_raw']:.0f}; crossbfm / raw = {result['ratio_mcap_write_vs_raw_mcap']:.2f} "
+        f"(target >= 0.8), crossbfm / per frame = {result['ratio_mcap_write_vs_mcap_per_frame']:.2f}"
+    )
     Console().print(
         f"full LAFAN1 ({LAFAN1_TOTAL_FRAMES:,} frames) parse + FK + MCAP on 2 cores: "
         f"~{result['lafan1_full_parse_fk_mcap_s_on_2_cores']:.1f} s"

@@ -134,7 +134,8 @@ def test_corrupt_file_raises_input_error(tmp_path: Path, damage: str):
 
 
 def test_fast_row_encoder_matches_protobuf_serializer():
-    from crossbfm.datasets.mcap_io import encode_rows
+    from crossbfm.datasets.mcap_file import message_records
+    from crossbfm.datasets.mcap_io import encode_table
 
     kinds = MessageType(
         "crossbfm.test.Kinds",
@@ -159,11 +160,15 @@ def test_fast_row_encoder_matches_protobuf_serializer():
         "count": np.arange(n),
         "f": np.r_[0.0, rng.normal(size=n - 1)],
     }
-    encoded = encode_rows(kinds, n, arrays)
+    blocks = encode_table(kinds, n, arrays)
+    records, lengths = message_records(1, np.arange(n), np.arange(n) * 7, blocks)
+    offsets = np.r_[0, np.cumsum(lengths)]
     for i in range(n):
         reference = kinds.make(**{k: v[i] for k, v in arrays.items()}).SerializeToString(deterministic=True)
-        assert encoded[i] == reference, i
-    assert encode_rows(LATENT, 1, {"robot": np.array(["g1"])}) is None  # strings take the protobuf path
+        message = b"".join(cells[i][np.broadcast_to(keep, cells.shape)[i]].tobytes() for cells, keep in blocks)
+        assert message == reference, i
+        assert records[offsets[i] + 31 : offsets[i + 1]] == reference, i  # the MCAP record holds the same bytes
+    assert encode_table(LATENT, 1, {"robot": np.array(["g1"])}) is None  # strings take the protobuf path
 
 
 def test_read_arrays_field_selection(tmp_path: Path):

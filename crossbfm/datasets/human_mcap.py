@@ -49,21 +49,23 @@ def frame_log_time_ns(frames: np.ndarray, fps: float) -> np.ndarray:
     return np.round(np.asarray(frames, dtype=np.float64) * (1e9 / fps)).astype(np.int64)
 
 
+def frame_arrays(motion: HumanMotion) -> dict[str, np.ndarray]:
+    """The :data:`HUMAN_FRAME` fields of every frame of ``motion``, as columns."""
+    return {
+        "frame": motion.frame_indices,
+        "timestamp_s": motion.timestamps_s,
+        "root_pos_w": motion.root_pos_w,
+        "root_quat_wxyz": motion.root_quat_w,
+        "joint_pos_w": motion.joint_pos_w,
+        "joint_quat_wxyz": motion.joint_quat_w,
+    }
+
+
 def write_human_motion(path: str | Path, motion: HumanMotion, info: ClipInfo) -> None:
     """Write one clip (atomically, byte-deterministic)."""
-    frames = motion.frame_indices
     with McapWriter(path) as out:
         out.add_channel(MOTION_TOPIC, HUMAN_FRAME, {"clip": motion.clip, "fps": repr(motion.fps)})
-        out.write_frames(
-            MOTION_TOPIC,
-            frame_log_time_ns(frames, motion.fps),
-            frame=frames,
-            timestamp_s=motion.timestamps_s,
-            root_pos_w=motion.root_pos_w,
-            root_quat_wxyz=motion.root_quat_w,
-            joint_pos_w=motion.joint_pos_w,
-            joint_quat_wxyz=motion.joint_quat_w,
-        )
+        out.write_frames(MOTION_TOPIC, frame_log_time_ns(motion.frame_indices, motion.fps), **frame_arrays(motion))
         out.add_metadata("crossbfm.clip", {k: str(v) for k, v in info.to_json().items()})
         out.add_metadata("crossbfm.skeleton", {k: json.dumps(v) for k, v in motion.skeleton.to_json().items()})
 

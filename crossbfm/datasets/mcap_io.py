@@ -25,7 +25,9 @@ Adding a per-frame record type is one declaration::
         arrays = mcap_in.read_arrays("/latent", start_ns=..., end_ns=...)  # {"z": (N, 256), ...}
 
 Speed: :meth:`McapWriter.write_frames` encodes numeric per-frame records straight from numpy
-columns (:func:`encode_rows`); the remaining cost is the ``mcap`` package's per-message Python.
+columns (:func:`encode_table`) and frames, chunks and indexes them as whole arrays
+(:mod:`crossbfm.datasets.mcap_file`), so writing costs about what compression does; still one
+message per frame.
 
 Determinism: the same calls give byte-identical files. Nothing reads the clock (log/publish
 times come from the data; attachment times default to 0), the header's library string is fixed,
@@ -45,10 +47,11 @@ from typing import Any
 
 import numpy as np
 
-from crossbfm.datasets.mcap_schema import SCALAR_KINDS, Field, MessageType, encode_rows
+from crossbfm.datasets.mcap_file import ChunkedMcapFile, message_records
+from crossbfm.datasets.mcap_schema import SCALAR_KINDS, Block, Field, MessageType, encode_table
 from crossbfm.errors import InputError
 
-__all__ = ["SCALAR_KINDS", "Field", "McapReader", "McapWriter", "MessageType", "encode_rows"]
+__all__ = ["SCALAR_KINDS", "Field", "McapReader", "McapWriter", "MessageType", "encode_table"]
 
 LIBRARY = "crossbfm"
 PROFILE = "crossbfm"
@@ -59,13 +62,10 @@ class McapWriter:
     """Deterministic MCAP writer; use as a context manager. Publishes ``path`` atomically on close."""
 
     def __init__(self, path: str | Path, *, chunk_size: int = DEFAULT_CHUNK_SIZE) -> None:
-        from mcap.writer import CompressionType, Writer
-
         self.path = Path(path)
         self._tmp_path = self.path.with_name(f".{self.path.name}.tmp")
         self._file = open(self._tmp_path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile=PROFILE, library=LIBRARY)
+        self._writer = ChunkedMcapFile(self._file, chunk_size=chunk_size, profile=PROFILE, library=LIBRARY)
         self._channels: dict[str, tuple[int, MessageType]] = {}
         self._schemas: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
@@ -74,10 +74,10 @@ class McapWriter:
         if topic in self._channels:
             raise ValueError(f"{self.path}: channel {topic!r} already added")
         if message_type.full_name not in self._schemas:
-            self._schemas[message_type.full_name] = self._writer.register_schema(
+            self._schemas[message_type.full_name] = self._writer.add_schema(
                 name=message_type.full_name, encoding="protobuf", data=message_type.schema_bytes
             )
-        channel_id = self._writer.register_channel(
+        channel_id = self._writer.add_channel(
             topic=topic,
             message_encoding="protobuf",
             schema_id=self._schemas[message_type.full_name],
@@ -91,24 +91,22 @@ class McapWriter:
         _, message_type = self._channel(topic)
         if isinstance(message, Mapping):
             message = message_type.make(**message)
-        self._add(topic, int(log_time_ns), message.SerializeToString(deterministic=True))
+        payload = np.frombuffer(message.SerializeToString(deterministic=True), np.uint8)[None, :]
+        self._add(topic, np.array([log_time_ns], np.int64), [(payload, np.ones((1, 1), bool))])
 
-    def _add(self, topic: str, log_time_ns: int, data: bytes) -> None:
+    def _add(self, topic: str, log_time_ns: np.ndarray, blocks: list[Block]) -> None:
         channel_id, _ = self._channels[topic]
-        self._writer.add_message(
-            channel_id=channel_id,
-            log_time=log_time_ns,
-            publish_time=log_time_ns,
-            sequence=self._sequence[topic],
-            data=data,
-        )
-        self._sequence[topic] += 1
+        first = self._sequence[topic]
+        sequence = np.arange(first, first + len(log_time_ns), dtype=np.uint32)
+        records, lengths = message_records(channel_id, sequence, log_time_ns, blocks)
+        self._writer.add_messages(channel_id, records, lengths, log_time_ns)
+        self._sequence[topic] = first + len(log_time_ns)
 
     def write_frames(self, topic: str, log_time_ns: np.ndarray, **arrays: np.ndarray) -> None:
         """One message per row: ``arrays[name][i]`` fills field ``name`` of message ``i``.
 
         Repeated fields take ``(T, ...)`` arrays (flattened per row), scalar fields ``(T,)``.
-        Numeric messages are encoded straight from the arrays (:func:`encode_rows`, the same bytes
+        Numeric messages are encoded straight from the arrays (:func:`encode_table`, the same bytes
         protobuf's deterministic serializer writes); others go through the protobuf classes.
         """
         _, message_type = self._channel(topic)
@@ -116,18 +114,17 @@ class McapWriter:
         for name, values in arrays.items():
             if len(values) != count:
                 raise ValueError(f"{self.path}:{topic}: field {name!r} has {len(values)} rows, expected {count}")
-        times = np.asarray(log_time_ns, dtype=np.int64).tolist()
-        encoded = encode_rows(message_type, count, arrays)
+        times = np.asarray(log_time_ns, dtype=np.int64)
+        encoded = encode_table(message_type, count, arrays)
         if encoded is not None:
-            for t, data in zip(times, encoded, strict=True):
-                self._add(topic, t, data)
+            self._add(topic, times, encoded)
             return
         repeated = {f.name for f in message_type.fields if f.repeated}
         columns = {
             name: (np.asarray(v).reshape(count, -1).tolist() if name in repeated else np.asarray(v).tolist())
             for name, v in arrays.items()
         }
-        for i, t in enumerate(times):
+        for i, t in enumerate(times.tolist()):
             message = message_type.message_class()
             for name, column in columns.items():
                 if name in repeated:
@@ -137,12 +134,10 @@ class McapWriter:
             self.write(topic, t, message)
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
-        self._writer.add_metadata(name=name, data={k: str(v) for k, v in sorted(data.items())})
+        self._writer.add_metadata(name, {k: str(v) for k, v in sorted(data.items())})
 
     def add_attachment(self, name: str, data: bytes, media_type: str, log_time_ns: int = 0) -> None:
-        self._writer.add_attachment(
-            create_time=int(log_time_ns), log_time=int(log_time_ns), name=name, media_type=media_type, data=data
-        )
+        self._writer.add_attachment(name, data, media_type, int(log_time_ns), int(log_time_ns))
 
     def _channel(self, topic: str) -> tuple[int, MessageType]:
         try:

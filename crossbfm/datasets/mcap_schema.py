@@ -3,8 +3,8 @@
 :class:`MessageType` builds its ``FileDescriptorProto`` with ``google.protobuf.descriptor_pb2``
 (no ``protoc``), gives the serialized ``FileDescriptorSet`` that :mod:`crossbfm.datasets.mcap_io`
 stores in each channel's schema record, a message class, and the equivalent ``.proto`` text.
-:func:`encode_rows` writes the wire bytes of many numeric messages straight from numpy columns
-(byte-identical to protobuf's deterministic serializer, several times faster for arrays).
+:func:`encode_table` writes the wire bytes of many numeric messages straight from numpy columns
+(byte-identical to protobuf's deterministic serializer, with no Python work per message).
 """
 
 from __future__ import annotations
@@ -115,6 +115,7 @@ class MessageType:
 
 _FIXED_WIRE = {"double": (1, "<f8"), "float": (5, "<f4")}  # wire type, little-endian dtype
 _VARINT_KINDS = ("int64", "int32", "uint32", "uint64", "bool")
+_VARINT_BYTES = 10  # a 64-bit value in 7-bit groups
 
 
 def _varint(value: int) -> bytes:
@@ -127,38 +128,59 @@ def _varint(value: int) -> bytes:
     return bytes(out)
 
 
-def encode_rows(message_type: MessageType, count: int, arrays: Mapping[str, np.ndarray]) -> list[bytes] | None:
+def _varint_columns(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Varint bytes of ``(T,)`` integers as ``(T, 10)`` uint8 cells and the ``(T, 10)`` bytes in use."""
+    raw = values.astype(np.int64).view(np.uint64)[:, None]  # negative: 64-bit two's complement
+    shifts = np.arange(_VARINT_BYTES, dtype=np.uint64) * np.uint64(7)
+    groups = (raw >> shifts) & np.uint64(0x7F)
+    used = np.maximum(1, ((raw >> shifts) != 0).sum(axis=1, keepdims=True))  # bytes per value
+    index = np.arange(_VARINT_BYTES)[None, :]
+    cells = (groups | np.where(index < used - 1, np.uint64(0x80), np.uint64(0))).astype(np.uint8)
+    return cells, index < used
+
+
+Block = tuple[np.ndarray, np.ndarray]
+"""``(cells, keep)``: ``(T, w)`` uint8 bytes of one field part and which of them a message holds
+(``keep`` broadcasts to ``cells``: ``(1, 1)`` always, ``(T, 1)`` per message, ``(T, w)`` per byte)."""
+
+
+def encode_table(message_type: MessageType, count: int, arrays: Mapping[str, np.ndarray]) -> list[Block] | None:
     """Protobuf wire bytes of ``count`` messages built from column arrays, or ``None`` when unsupported.
 
-    Supports scalar numeric fields and repeated ``double``/``float`` (packed) -- the per-frame
-    records of this project. Output equals ``SerializeToString(deterministic=True)``: fields in
-    number order, proto3 defaults (zero scalars, empty arrays) left out.
+    Returns blocks (:data:`Block`) in field order: message ``i`` is the concatenation over blocks
+    of ``cells[i][keep[i]]``. Supports scalar numeric fields and repeated ``double``/``float``
+    (packed) -- the per-frame records of this project. Each message equals
+    ``SerializeToString(deterministic=True)``: fields in number order, proto3 defaults (zero
+    scalars, empty arrays) left out.
     """
     fields = {f.name: (number, f) for number, f in enumerate(message_type.fields, start=1)}
     unknown = set(arrays) - set(fields)
     if unknown:
         raise ValueError(f"{message_type.full_name} has no fields {sorted(unknown)}; fields: {list(fields)}")
-    columns: list[list[bytes]] = []
+    always = np.ones((1, 1), bool)
+    blocks: list[Block] = []
     for name, (number, f) in sorted(((n, fields[n]) for n in arrays), key=lambda item: item[1][0]):
         if f.kind in _FIXED_WIRE:
             wire, dtype = _FIXED_WIRE[f.kind]
-            values = np.ascontiguousarray(np.asarray(arrays[name], dtype=np.float64).reshape(count, -1), dtype=dtype)
+            values = np.ascontiguousarray(np.asarray(arrays[name]).reshape(count, -1), dtype=dtype)
             width = values.shape[1] * values.itemsize
-            blob = values.tobytes()
-            rows = [blob[i * width : (i + 1) * width] for i in range(count)]
+            row_bytes = values.view(np.uint8).reshape(count, width)
             if f.repeated:
-                header = _varint(number << 3 | 2) + _varint(width) if width else b""
-                columns.append([header + row for row in rows])
+                if width:
+                    header = np.frombuffer(_varint(number << 3 | 2) + _varint(width), np.uint8)
+                    blocks += [(np.broadcast_to(header, (count, len(header))), always), (row_bytes, always)]
             elif values.shape[1] != 1:
                 raise ValueError(f"{message_type.full_name}.{name} is scalar but got {values.shape[1]} values per row")
             else:
-                tag = _varint(number << 3 | wire)
-                columns.append([tag + row if any(row) else b"" for row in rows])
+                present = row_bytes.any(axis=1, keepdims=True)  # -0.0 is written, as protobuf does
+                tag = np.frombuffer(_varint(number << 3 | wire), np.uint8)
+                blocks += [(np.broadcast_to(tag, (count, len(tag))), present), (row_bytes, present)]
         elif f.kind in _VARINT_KINDS and not f.repeated:
-            tag = _varint(number << 3)
-            columns.append(
-                [tag + _varint(int(v)) if v else b"" for v in np.asarray(arrays[name]).reshape(count).tolist()]
-            )
+            values = np.asarray(arrays[name]).reshape(count)
+            present = (values != 0)[:, None]
+            tag = np.frombuffer(_varint(number << 3), np.uint8)
+            varint, used = _varint_columns(values)
+            blocks += [(np.broadcast_to(tag, (count, len(tag))), present), (varint, used & present)]
         else:
             return None
-    return [b"".join(parts) for parts in zip(*columns, strict=True)] if columns else [b""] * count
+    return blocks

@@ -1,0 +1,267 @@
+"""Chunked, indexed MCAP file writing with whole columns of messages at once.
+
+The ``mcap`` package's :class:`mcap.writer.Writer` takes one message per call and spends about ten
+Python calls on each (record framing, index entry, statistics); for per-frame records that is most
+of a stage's write time. :class:`ChunkedMcapFile` writes the same file layout (header, zstd chunks,
+a message index per channel after each chunk, schemas, channels, statistics, chunk / metadata /
+attachment indexes and summary offsets in the summary, CRCs) but takes a block of message records
+built with numpy (:func:`message_records`) and cuts it into chunks with array arithmetic. Every
+record other than messages and message indexes is serialized by ``mcap.records``, so the file is
+read by ``mcap``'s own reader (and Foxglove, ``mcap cat``) like one written by ``mcap.writer``.
+
+Deterministic: bytes depend only on the calls (no clock; fixed zstd level and chunk size).
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections import defaultdict
+from collections.abc import Sequence
+from typing import BinaryIO
+
+import numpy as np
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+
+from crossbfm.datasets.mcap_schema import Block
+
+MAGIC = b"\x89MCAP0\r\n"
+ZSTD_LEVEL = 3
+"""zstd level of every chunk (the ``zstandard`` default, as ``mcap.writer`` uses)."""
+MESSAGE_HEADER = np.dtype(
+    [("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log", "<u8"), ("publish", "<u8")]
+)
+"""A message record's framing: opcode, record length, then the message's fixed fields (31 bytes)."""
+
+
+def message_records(
+    channel_id: int, sequence: np.ndarray, log_time_ns: np.ndarray, blocks: Sequence[Block]
+) -> tuple[bytes, np.ndarray]:
+    """MCAP message records of ``T`` messages, concatenated, and each record's length ``(T,)``.
+
+    Message ``i``'s payload is the concatenation over ``blocks`` of ``cells[i][keep[i]]``
+    (:func:`crossbfm.datasets.mcap_schema.encode_table`). Publish time = log time. Runs of
+    messages that keep every byte (all but a few: proto3 leaves out zero scalars) are copied as
+    one rectangle; only the others go through a boolean gather.
+    """
+    count = len(log_time_ns)
+    sizes = np.zeros(count, np.int64)
+    complete = np.ones(count, bool)
+    for cells, keep in blocks:
+        kept = np.broadcast_to(keep, (count, keep.shape[1]))
+        sizes += kept.sum(axis=1) * (cells.shape[1] if keep.shape[1] == 1 else 1)
+        complete &= kept.all(axis=1)
+    header = np.empty(count, MESSAGE_HEADER)
+    header["opcode"] = Opcode.MESSAGE
+    header["length"] = sizes + MESSAGE_HEADER.itemsize - 9  # the record's body: after opcode and length
+    header["channel"] = channel_id
+    header["sequence"] = sequence
+    header["log"] = log_time_ns
+    header["publish"] = log_time_ns
+    table = np.concatenate([header.view(np.uint8).reshape(count, -1)] + [cells for cells, _ in blocks], axis=1)
+    # boundaries of runs of complete / incomplete messages
+    edges = np.flatnonzero(np.diff(complete.astype(np.int8))) + 1
+    pieces = []
+    for start, stop in zip(np.r_[0, edges], np.r_[edges, count], strict=True):
+        if complete[start]:
+            pieces.append(table[start:stop].tobytes())
+        else:
+            mask = [np.ones((stop - start, MESSAGE_HEADER.itemsize), bool)]
+            mask += [
+                np.broadcast_to(keep[start:stop] if len(keep) == count else keep, (stop - start, cells.shape[1]))
+                for cells, keep in blocks
+            ]
+            pieces.append(table[start:stop][np.concatenate(mask, axis=1)].tobytes())
+    return b"".join(pieces), sizes + MESSAGE_HEADER.itemsize
+
+
+class ChunkedMcapFile:
+    """An MCAP file being written to ``stream``; call :meth:`finish` once, then close the stream."""
+
+    def __init__(self, stream: BinaryIO, *, chunk_size: int, profile: str, library: str) -> None:
+        self._stream = stream
+        self._chunk_size = chunk_size
+        self._compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
+        self._message_counts: dict[int, int] = defaultdict(int)
+        self._times: list[tuple[int, int]] = []  # (min, max) log time of each chunk
+        self._pending: list[tuple[int, bytes, np.ndarray, np.ndarray]] = []  # (channel, records, lengths, times)
+        self._pending_size = 0
+        self._metadata_count = self._attachment_count = 0
+        stream.write(MAGIC)
+        self._write_record(Header(profile, library))
+
+    def _write_record(self, record: object) -> tuple[int, int]:
+        """Serialize one ``mcap.records`` record to the stream; returns its offset and length."""
+        builder = RecordBuilder()
+        record.write(builder)  # type: ignore[attr-defined]
+        data = builder.end()
+        offset = self._stream.tell()
+        self._stream.write(data)
+        return offset, len(data)
+
+    def add_schema(self, name: str, encoding: str, data: bytes) -> int:
+        schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
+        self._schemas.append(schema)
+        self._write_record(schema)
+        return schema.id
+
+    def add_channel(self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str]) -> int:
+        channel = Channel(
+            id=len(self._channels) + 1,
+            topic=topic,
+            message_encoding=message_encoding,
+            schema_id=schema_id,
+            metadata=metadata,
+        )
+        self._channels.append(channel)
+        self._write_record(channel)
+        return channel.id
+
+    def add_messages(self, channel_id: int, records: bytes, lengths: np.ndarray, log_time_ns: np.ndarray) -> None:
+        """Append message records (:func:`message_records`), starting a new chunk past ``chunk_size`` bytes."""
+        self._message_counts[channel_id] += len(lengths)
+        ends = np.cumsum(lengths)
+        first = 0
+        while first < len(lengths):
+            # a chunk is closed by the record that takes it past chunk_size (as mcap.writer does)
+            base = int(ends[first - 1]) if first else 0
+            room = self._chunk_size - self._pending_size
+            stop = min(len(lengths), int(np.searchsorted(ends, base + room, side="right")) + 1)
+            start_byte = base
+            self._pending.append(
+                (channel_id, records[start_byte : int(ends[stop - 1])], lengths[first:stop], log_time_ns[first:stop])
+            )
+            self._pending_size += int(ends[stop - 1]) - start_byte
+            first = stop
+            if self._pending_size > self._chunk_size:
+                self._finish_chunk()
+
+    def _finish_chunk(self) -> None:
+        if not self._pending:
+            return
+        data = b"".join(records for _, records, _, _ in self._pending)
+        times = np.concatenate([t for _, _, _, t in self._pending])
+        offsets = np.cumsum(np.concatenate([[0]] + [n for _, _, n, _ in self._pending]))[:-1]
+        compressed = self._compressor.compress(data)
+        chunk = Chunk(
+            compression="zstd",
+            data=compressed,
+            message_start_time=int(times.min()),
+            message_end_time=int(times.max()),
+            uncompressed_crc=zlib.crc32(data),
+            uncompressed_size=len(data),
+        )
+        chunk_offset, chunk_length = self._write_record(chunk)
+        index_start = self._stream.tell()
+        channels = np.concatenate([np.full(len(n), c) for c, _, n, _ in self._pending])
+        index_offsets = {}
+        for channel_id in dict.fromkeys(c for c, _, _, _ in self._pending):  # first-seen order
+            chosen = channels == channel_id
+            entries = np.stack([times[chosen], offsets[chosen]], axis=1).astype("<u8").tobytes()
+            index_offsets[channel_id] = self._stream.tell()
+            self._stream.write(
+                struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(entries), channel_id, len(entries)) + entries
+            )
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=chunk.message_start_time,
+                message_end_time=chunk.message_end_time,
+                chunk_start_offset=chunk_offset,
+                chunk_length=chunk_length,
+                message_index_offsets=index_offsets,
+                message_index_length=self._stream.tell() - index_start,
+                compression=chunk.compression,
+                compressed_size=len(compressed),
+                uncompressed_size=chunk.uncompressed_size,
+            )
+        )
+        self._times.append((chunk.message_start_time, chunk.message_end_time))
+        self._pending, self._pending_size = [], 0
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        offset, length = self._write_record(Metadata(name=name, metadata=data))
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+        self._metadata_count += 1
+
+    def add_attachment(self, name: str, data: bytes, media_type: str, log_time_ns: int, create_time_ns: int) -> None:
+        attachment = Attachment(
+            create_time=create_time_ns, log_time=log_time_ns, name=name, media_type=media_type, data=data
+        )
+        offset, length = self._write_record(attachment)
+        self._attachment_indexes.append(
+            AttachmentIndex(
+                offset=offset,
+                length=length,
+                create_time=create_time_ns,
+                log_time=log_time_ns,
+                data_size=len(data),
+                name=name,
+                media_type=media_type,
+            )
+        )
+        self._attachment_count += 1
+
+    def finish(self) -> None:
+        """Close the last chunk, write the summary section, footer and closing magic."""
+        self._finish_chunk()
+        self._write_record(DataEnd(0))
+        summary_start = self._stream.tell()
+        builder = RecordBuilder()
+        offsets = []
+        statistics = Statistics(
+            attachment_count=self._attachment_count,
+            channel_count=len(self._channels),
+            channel_message_counts=dict(self._message_counts),
+            chunk_count=len(self._chunk_indexes),
+            message_count=sum(self._message_counts.values()),
+            metadata_count=self._metadata_count,
+            message_start_time=min((t for t, _ in self._times), default=0),
+            message_end_time=max((t for _, t in self._times), default=0),
+            schema_count=len(self._schemas),
+        )
+        groups = (
+            (Opcode.SCHEMA, self._schemas),
+            (Opcode.CHANNEL, self._channels),
+            (Opcode.STATISTICS, [statistics]),
+            (Opcode.CHUNK_INDEX, self._chunk_indexes),
+            (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
+            (Opcode.METADATA_INDEX, self._metadata_indexes),
+        )
+        for opcode, records in groups:
+            group_start = builder.count
+            for record in records:
+                record.write(builder)
+            offsets.append(SummaryOffset(opcode, summary_start + group_start, builder.count - group_start))
+        summary_offset_start = summary_start + builder.count
+        for offset in offsets:
+            offset.write(builder)
+        summary = builder.end()
+        footer_prefix = struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start)
+        crc = zlib.crc32(footer_prefix, zlib.crc32(summary))
+        self._stream.write(summary)
+        self._write_record(
+            Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc)
+        )
+        self._stream.write(MAGIC)
