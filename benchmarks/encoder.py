@@ -106,20 +106,31 @@ def streaming_ms(streams: int, positions: str = "rotary", frames: int = 512) -> 
     return 1e3 * float(np.median(times)), 1e3 * float(np.percentile(times, 90))
 
 
+def latest_entries(store, stages: tuple[str, ...]) -> dict:
+    """The entries each stage built last, checked to be built on one another (any code version)."""
+    records = {name: store.read_latest(name) for name in stages}
+    missing = [name for name, record in records.items() if record is None]
+    if missing:
+        raise SystemExit(f"{store.workspace}: stages {missing} are not built; run pipeline run --until label")
+    for name, record in records.items():
+        for upstream, key in record["components"]["inputs"].items():
+            if upstream in records and records[upstream]["key"] != key:
+                raise SystemExit(
+                    f"{store.workspace}: the last {name} was built on another {upstream}; rerun the pipeline"
+                )
+    return {name: store.read_entry(name, record["key"]) for name, record in records.items()}
+
+
 def context_comparison(workspace: Path, epochs: int) -> dict[str, dict]:
     """Before (absolute, restarting) and after (rotary, sliding) on a built default workspace."""
     from crossbfm.determinism import DeterministicTorch
     from crossbfm.encoder.metrics import cosine_by_window_position, latent_metrics, predict_clips, summarise
     from crossbfm.encoder.train import train_encoder
-    from crossbfm.pipeline import open_pipeline
     from crossbfm.pipeline.stage import StageContext
+    from crossbfm.pipeline.store import Store
     from crossbfm.stages.encoder import EncoderParams, encoder_configs, load_corpus
 
-    pipeline = open_pipeline(workspace)
-    inputs = {name: pipeline.entry(name) for name in ("ingest", "align", "label")}
-    missing = [name for name, entry in inputs.items() if entry is None]
-    if missing:
-        raise SystemExit(f"{workspace}: stages {missing} are not built; run pipeline run --until label -w {workspace}")
+    inputs = latest_entries(Store(workspace), ("ingest", "align", "label"))
     params = EncoderParams(epochs=epochs, validate_every_epochs=epochs)
     robots = sorted({n.rpartition("__")[2] for n in inputs["align"].unit_names})
     corpus, _ = load_corpus(StageContext(params=params, inputs=inputs, workspace=workspace), robots)

@@ -99,14 +99,18 @@ def sinusoidal_encoding(max_len: int, width: int) -> torch.Tensor:
     return table.float()
 
 
-def rotary_tables(positions: torch.Tensor, head_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+def rotary_frequencies(head_dim: int, device: torch.device | None = None) -> torch.Tensor:
+    """``(head_dim / 2,)`` float64 angular frequencies [rad / frame] of the rotary pairs."""
+    return ROTARY_BASE ** (-torch.arange(0, head_dim, 2, dtype=torch.float64, device=device) / head_dim)
+
+
+def rotary_tables(positions: torch.Tensor, frequencies: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``(cos, sin)``, each ``(N, head_dim / 2)`` float32, of integer frame ``positions`` ``(N,)``.
 
     Angles are formed in float64, so a stream millions of frames long rotates as exactly as
     position 0 (the relative offset is what attention sees).
     """
-    frequency = ROTARY_BASE ** (-torch.arange(0, head_dim, 2, dtype=torch.float64) / head_dim)
-    angle = positions.to(torch.float64)[:, None] * frequency.to(positions.device)
+    angle = positions.to(torch.float64)[:, None] * frequencies
     return torch.cos(angle).float(), torch.sin(angle).float()
 
 
@@ -218,7 +222,8 @@ class CrossEmbodimentEncoder(nn.Module):
             mask = valid[:, None, None, :]  # (B, 1, 1, T): padding is never a key
         rotary = None
         if cfg.positions == "rotary":
-            rotary = rotary_tables(torch.arange(frames, device=features.device), cfg.head_dim)
+            positions = torch.arange(frames, device=features.device)
+            rotary = rotary_tables(positions, rotary_frequencies(cfg.head_dim, features.device))
         hidden = self.embed(features)
         for layer in self.layers:
             hidden = layer(hidden, rotary, mask, cfg.causal)

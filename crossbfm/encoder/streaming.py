@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from crossbfm.encoder.model import CrossEmbodimentEncoder, EncoderLayer, rotary_tables, rotate
+from crossbfm.encoder.model import CrossEmbodimentEncoder, EncoderLayer, rotary_frequencies, rotary_tables, rotate
 
 OUTPUT_BLOCK_CONTEXTS = 8
 """Sliding inference: output frames per block, in units of ``context_frames``."""
@@ -114,6 +114,7 @@ class StreamingEncoder:
         # The step calls torch.nn.functional on the layers' own parameters (no module dispatch):
         # at one token per step, call overhead is a third of the latency.
         self._layers = [_LayerWeights(layer) for layer in model.layers]
+        self._frequencies = rotary_frequencies(cfg.head_dim, weight.device)
         self.frames_seen = 0
 
     def reset(self) -> None:
@@ -132,15 +133,18 @@ class StreamingEncoder:
         rotary = None
         if cfg.slides:
             slot, keys = self.frames_seen % self.context_frames, min(self.frames_seen + 1, self.context_frames)
-            rotary = rotary_tables(torch.tensor([self.frames_seen], device=x.device), cfg.head_dim)
+            position = torch.tensor([self.frames_seen], device=x.device)
+            rotary = rotary_tables(position, self._frequencies)
         else:  # restart the context every context_frames frames
             slot = keys = self.frames_seen % self.context_frames
             keys += 1
             hidden = hidden + self.model.positional_encoding[slot]
         for w, cached_k, cached_v in zip(self._layers, self._keys, self._values, strict=True):
-            q, k, v = F.linear(F.layer_norm(hidden, (width,), *w.norm1, w.eps), *w.qkv).view(split).unbind(1)
-            if rotary is not None:
-                q, k = rotate(q, *rotary), rotate(k, *rotary)
+            qkv = F.linear(F.layer_norm(hidden, (width,), *w.norm1, w.eps), *w.qkv).view(split)
+            if rotary is None:
+                q, k, v = qkv.unbind(1)
+            else:  # queries and keys rotated in one call
+                (q, k), v = rotate(qkv[:, :2], *rotary).unbind(1), qkv[:, 2]
             cached_k[:, :, slot : slot + 1] = k  # (S, heads, 1, head_dim)
             cached_v[:, :, slot : slot + 1] = v
             mixed = F.scaled_dot_product_attention(q, cached_k[:, :, :keys], cached_v[:, :, :keys])
