@@ -182,3 +182,49 @@ def test_read_arrays_field_selection(tmp_path: Path):
         assert empty["qpos"].shape == (0,) and empty["log_time_ns"].shape == (0,)
         with pytest.raises(InputError, match=r"no fields \['nope'\]"):
             mcap_in.read_arrays("/latent", fields=("qpos", "nope"))
+
+
+def test_same_messages_index_and_statistics_as_the_mcap_package_writer(tmp_path: Path):
+    """Our columnar writer against ``mcap.writer.Writer`` given the same messages one at a time."""
+    from mcap.reader import make_reader
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import CompressionType, Writer
+
+    ours = tmp_path / "a.mcap"
+    _write(ours, chunk_size=1 << 12)
+    with open(ours, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        messages = [(c.topic, m.log_time, m.publish_time, m.sequence, m.data) for _, c, m in reader.iter_messages()]
+    theirs = tmp_path / "b.mcap"
+    with open(theirs, "wb") as f:
+        writer = Writer(f, chunk_size=1 << 12, compression=CompressionType.ZSTD)
+        writer.start(profile="crossbfm", library="crossbfm")
+        for schema in summary.schemas.values():
+            writer.register_schema(name=schema.name, encoding=schema.encoding, data=schema.data)
+        for channel in summary.channels.values():
+            writer.register_channel(channel.topic, channel.message_encoding, channel.schema_id, dict(channel.metadata))
+        topics = {c.topic: c.id for c in summary.channels.values()}
+        for topic, log_time, publish_time, sequence, data in messages:
+            writer.add_message(topics[topic], log_time, data, publish_time, sequence)
+        writer.finish()
+    with open(theirs, "rb") as f:
+        reference = make_reader(f).get_summary()
+        f.seek(0)
+        assert [(c.topic, m.log_time, m.sequence, m.data) for _, c, m in make_reader(f).iter_messages()] == [
+            (t, lt, s, d) for t, lt, _, s, d in messages
+        ]
+    assert len(messages) == NUM + 1 and all(lt == pt for _, lt, pt, _, _ in messages)
+    assert [m[3] for m in messages if m[0] == "/latent"] == list(range(NUM))  # sequence numbers per channel
+    ours_stats, their_stats = summary.statistics, reference.statistics
+    assert dict(ours_stats.channel_message_counts) == dict(their_stats.channel_message_counts)
+    for name in ("message_count", "message_start_time", "message_end_time", "schema_count", "channel_count"):
+        assert getattr(ours_stats, name) == getattr(their_stats, name), name
+    assert ours_stats.chunk_count == len(summary.chunk_indexes) > 10
+    # every chunk's message index points at its messages: a time-range read through the index
+    with open(ours, "rb") as f:
+        ranged = [m.log_time for _, _, m in make_reader(f).iter_messages(starting_at=10**9, ending_before=2 * 10**9)]
+    assert ranged == [t for _, t, _, _, _ in messages if 10**9 <= t < 2 * 10**9]
+    with open(ours, "rb") as f:  # CRCs of chunks and summary check out, records parse in order
+        records = list(StreamReader(f, validate_crcs=True).records)
+    assert type(records[0]).__name__ == "Header" and type(records[-1]).__name__ == "Footer"
