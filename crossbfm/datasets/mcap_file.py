@@ -106,7 +106,7 @@ class ChunkedMcapFile:
         self._attachment_indexes: list[AttachmentIndex] = []
         self._message_counts: dict[int, int] = defaultdict(int)
         self._times: list[tuple[int, int]] = []  # (min, max) log time of each chunk
-        self._pending: list[tuple[int, bytes, np.ndarray, np.ndarray]] = []  # (channel, records, lengths, times)
+        self._pending: list[tuple[int, memoryview, np.ndarray, np.ndarray]] = []  # (channel, records, lengths, times)
         self._pending_size = 0
         self._metadata_count = self._attachment_count = 0
         stream.write(MAGIC)
@@ -143,17 +143,17 @@ class ChunkedMcapFile:
         """Append message records (:func:`message_records`), starting a new chunk past ``chunk_size`` bytes."""
         self._message_counts[channel_id] += len(lengths)
         ends = np.cumsum(lengths)
+        view = memoryview(records)  # chunks take slices of it without copying
         first = 0
         while first < len(lengths):
             # a chunk is closed by the record that takes it past chunk_size (as mcap.writer does)
             base = int(ends[first - 1]) if first else 0
             room = self._chunk_size - self._pending_size
             stop = min(len(lengths), int(np.searchsorted(ends, base + room, side="right")) + 1)
-            start_byte = base
             self._pending.append(
-                (channel_id, records[start_byte : int(ends[stop - 1])], lengths[first:stop], log_time_ns[first:stop])
+                (channel_id, view[base : int(ends[stop - 1])], lengths[first:stop], log_time_ns[first:stop])
             )
-            self._pending_size += int(ends[stop - 1]) - start_byte
+            self._pending_size += int(ends[stop - 1]) - base
             first = stop
             if self._pending_size > self._chunk_size:
                 self._finish_chunk()
@@ -161,7 +161,8 @@ class ChunkedMcapFile:
     def _finish_chunk(self) -> None:
         if not self._pending:
             return
-        data = b"".join(records for _, records, _, _ in self._pending)
+        pieces = [records for _, records, _, _ in self._pending]
+        data = pieces[0] if len(pieces) == 1 else b"".join(pieces)
         times = np.concatenate([t for _, _, _, t in self._pending])
         offsets = np.cumsum(np.concatenate([[0]] + [n for _, _, n, _ in self._pending]))[:-1]
         compressed = self._compressor.compress(data)
