@@ -3,8 +3,11 @@
 Tracking (per robot, validation clips): the joint-conditioned tracker, the latent-conditioned one
 fed z* (oracle), ẑ (encoder) and the random baselines; Δ_cond = latent − joint joint MAE, and the
 paper's gap closed = (random − inferred) / (random − oracle) with the held random direction as
-"random". Generalisation: the same figures on train vs validation clips. Probe: validation pose
-errors decoded from z*, ẑ and random z. A CPU smoke budget is stated as such on every table.
+"random". Generalisation: joint MAE of z* and ẑ on train vs validation clips, and the validation
+− train difference. Goal reaching: joint MAE to the goal pose over the last second before each
+switch with ẑ_goal vs random latents, falls and the peak joint acceleration during the on-sphere
+transitions. Probe: validation pose errors decoded from z*, ẑ and random z. A CPU smoke budget is
+stated as such on every table.
 """
 
 from __future__ import annotations
@@ -25,7 +28,9 @@ def _budget(budget: Mapping) -> str:
 
 
 def _fmt(value, digits: int = 4) -> str:
-    return "" if value is None else f"{value:.{digits}f}"
+    if value is None:
+        return ""
+    return str(value) if isinstance(value, int) else f"{value:.{digits}f}"
 
 
 def tracking_rows(rows: Mapping[str, Mapping], split: str) -> list[dict]:
@@ -52,6 +57,45 @@ def tracking_rows(rows: Mapping[str, Mapping], split: str) -> list[dict]:
         if None not in (random, oracle, inferred) and abs(random - oracle) > 1e-12:
             closed = (random - inferred) / (random - oracle)
         row["gap_closed"] = closed
+        out.append(row)
+    return out
+
+
+def generalisation_rows(rows: Mapping[str, Mapping]) -> list[dict]:
+    """One row per robot x seed: latent-conditioned joint MAE with z* and ẑ on train vs validation clips."""
+    train = {(r["robot"], r["seed"]): r for r in tracking_rows(rows, "train")}
+    out = []
+    for row in tracking_rows(rows, "validation"):
+        seen = train.get((row["robot"], row["seed"]), {})
+        out_row = {"robot": row["robot"], "seed": row["seed"], "budget": row["budget"]}
+        for feed in ("oracle", "encoder"):
+            key = f"latent_{feed}_joint_mae_rad"
+            trained, held_out = seen.get(key), row.get(key)
+            out_row |= {f"{feed}_train_rad": trained, f"{feed}_validation_rad": held_out}
+            out_row[f"{feed}_gap_rad"] = None if trained is None or held_out is None else held_out - trained
+        out.append(out_row)
+    return out
+
+
+def goal_rows(rows: Mapping[str, Mapping]) -> list[dict]:
+    """One row per robot x seed: goal reaching with ẑ_goal vs random latents."""
+    out = []
+    for m in rows.values():
+        if "goal" not in m:
+            continue
+        robot, _, seed = m["tracker"].split("__")
+        goal = m["goal"]
+        row = {
+            "robot": robot,
+            "seed": seed,
+            "budget": _budget(m["budget"]),
+            "schedule": f"{goal['num_goals']} goals in {goal['sequences']} sequences, {goal['goal_steps']} steps each, "
+            f"{goal['transition_steps']}-step transitions",
+            "standing_joint_mae_rad": goal["standing_joint_mae_rad"],
+        }
+        for feed, figures in goal["feeds"].items():
+            for metric in ("joint_mae_rad", "scored_goals", "fall_rate", "peak_joint_acc_rad_s2", "mean_peak_joint_acc_rad_s2"):
+                row[f"{feed}_{metric}"] = figures[metric]
         out.append(row)
     return out
 
@@ -85,6 +129,7 @@ def reward_rows(rows: Mapping[str, Mapping]) -> list[dict]:
         row["gain"] = summary.get("mean", {}).get("gain")
         row["hold_steps"] = m["reward"].get("hold_steps")
         row["not_prompted"] = ", ".join(m["reward"].get("not_prompted", []))
+        row["not_applicable"] = ", ".join(m["reward"].get("not_applicable", []))
         out.append(row)
     return out
 
@@ -111,6 +156,27 @@ TRACKING_COLUMNS = [
     ("joint_fall_rate", "joint falls"),
     ("latent_encoder_fall_rate", "latent ẑ falls"),
 ]
+GENERALISATION_COLUMNS = [
+    ("robot", "robot"),
+    ("oracle_train_rad", "z* train MAE [rad]"),
+    ("oracle_validation_rad", "z* validation MAE"),
+    ("oracle_gap_rad", "z* validation − train"),
+    ("encoder_train_rad", "ẑ train MAE"),
+    ("encoder_validation_rad", "ẑ validation MAE"),
+    ("encoder_gap_rad", "ẑ validation − train"),
+]
+GOAL_COLUMNS = [
+    ("robot", "robot"),
+    ("encoder_joint_mae_rad", "ẑ_goal MAE to goal [rad]"),
+    ("random_joint_mae_rad", "random z MAE"),
+    ("standing_joint_mae_rad", "standing pose MAE"),
+    ("encoder_fall_rate", "ẑ_goal falls"),
+    ("random_fall_rate", "random z falls"),
+    ("encoder_scored_goals", "ẑ_goal goals scored"),
+    ("encoder_peak_joint_acc_rad_s2", "ẑ_goal peak joint acc. [rad/s²]"),
+    ("encoder_mean_peak_joint_acc_rad_s2", "ẑ_goal mean transition peak"),
+    ("random_peak_joint_acc_rad_s2", "random z peak joint acc."),
+]
 PROBE_COLUMNS = [
     ("robot", "robot"),
     ("oracle_joint_mae_rad", "z* joints [rad]"),
@@ -134,6 +200,19 @@ def write_report(rows: Mapping[str, Mapping], out_dir: Path) -> dict:
         lines += [f"## Tracking, {split} clips", "", "Trackers: " + "; ".join(budgets) + ".", ""]
         lines += _table(table, TRACKING_COLUMNS) + [""]
         csv_rows += [{"table": f"tracking_{split}", **r} for r in table]
+    generalisation = generalisation_rows(rows)
+    if generalisation:
+        lines += ["## Generalisation (latent-conditioned tracking, train vs validation clips)", ""]
+        lines += ["Trackers: " + "; ".join(sorted({r["budget"] for r in generalisation})) + ".", ""]
+        lines += _table(generalisation, GENERALISATION_COLUMNS) + [""]
+        csv_rows += [{"table": "generalisation", **r} for r in generalisation]
+    goals = goal_rows(rows)
+    if goals:
+        lines += ["## Goal reaching (joint MAE to the goal over the last second before each switch)", ""]
+        lines += ["From standing; " + "; ".join(sorted({r["schedule"] for r in goals})) + ".", ""]
+        lines += ["Trackers: " + "; ".join(sorted({r["budget"] for r in goals})) + ".", ""]
+        lines += _table(goals, GOAL_COLUMNS) + [""]
+        csv_rows += [{"table": "goal", **r} for r in goals]
     rewards = reward_rows(rows)
     if rewards:
         categories = sorted(
@@ -144,7 +223,8 @@ def write_report(rows: Mapping[str, Mapping], out_dir: Path) -> dict:
             columns += [(f"{category}_source", f"{category} source"), (f"{category}_target", f"{category} target")]
         columns += [
             ("gain", "gain (target − source)"),
-            ("not_prompted", "not prompted (no frame rewarded / not applicable)"),
+            ("not_prompted", "not prompted (no cached frame rewarded)"),
+            ("not_applicable", "not applicable (no arm tips / knees)"),
         ]
         holds = ", ".join(str(h) for h in sorted({r["hold_steps"] for r in rewards if r["hold_steps"]}))
         lines += [f"## Reward prompting (normalised return, second half of a {holds}-step hold)", ""]
@@ -157,7 +237,6 @@ def write_report(rows: Mapping[str, Mapping], out_dir: Path) -> dict:
         lines += [f"Decoder trained {probe[0]['probe_epochs']} epochs on the train clips' z*.", ""]
         lines += _table(probe, PROBE_COLUMNS) + [""]
         csv_rows += [{"table": "probe", **r} for r in probe]
-    lines += ["Goal reaching: not built yet.", ""]
     (out_dir / "report.md").write_text("\n".join(lines))
     fields = sorted({k for r in csv_rows for k in r}, key=lambda k: (k != "table", k))
     buffer = io.StringIO()
@@ -172,6 +251,7 @@ def write_report(rows: Mapping[str, Mapping], out_dir: Path) -> dict:
         "delta_cond_encoder_rad": {r["robot"]: r["delta_cond_encoder_rad"] for r in validation},
         "probe": {r["robot"]: {k: v for k, v in r.items() if k.endswith("_mae_rad")} for r in probe},
         "reward_gain": {r["robot"]: r["gain"] for r in rewards},
+        "goal_joint_mae_rad": {r["robot"]: r.get("encoder_joint_mae_rad") for r in goals},
     }
 
 

@@ -33,6 +33,16 @@ class ClipResult:
 
 
 @dataclass(frozen=True)
+class TrackingRun:
+    """What :meth:`TrackerRollout.run` gives: per-clip figures and the executed motion."""
+
+    clips: list[ClipResult]
+    qpos: np.ndarray
+    """``(N, nq)`` float32 executed ``qpos`` (root at the env origin, ``wxyz``, joints) on the
+    corpus row each step was compared with; ``NaN`` on rows not reached (after a fall)."""
+
+
+@dataclass(frozen=True)
 class HeldRollout:
     """States of ``E`` envs each holding one latent for ``T`` control steps (50 Hz)."""
 
@@ -44,6 +54,10 @@ class HeldRollout:
     """``(E, T, 8, 3)`` key-body points (with their offsets) [m], NaN where the robot has none."""
     fell_at: np.ndarray
     """``(E,)`` first step of a fall, or ``T`` where the robot never fell."""
+    joint_pos: np.ndarray
+    """``(E, T, n)`` joint positions [rad]."""
+    joint_vel: np.ndarray
+    """``(E, T, n)`` joint velocities [rad/s]."""
 
 
 class TrackerRollout:
@@ -109,7 +123,7 @@ class TrackerRollout:
         """``(N, d)`` the latent of every corpus row; assign in place to change what the policy sees."""
         return self.command.latent_table
 
-    def run(self) -> list[ClipResult]:
+    def run(self) -> TrackingRun:
         """Every clip from its frame 0 to its end or its first fall."""
         import torch
 
@@ -124,6 +138,8 @@ class TrackerRollout:
             joint_error = torch.zeros(n, device=self.device)
             body_error = torch.zeros(n, device=self.device)
             lengths = torch.as_tensor(self.lengths, device=self.device)
+            executed = torch.full((len(command.latent_table), self.robot.model.nq), torch.nan, device=self.device)
+            origins = unwrapped.scene.env_origins
             while active.any():
                 obs, _, _, _ = env.step(self.policy(obs))
                 terminated = unwrapped.termination_manager.terminated
@@ -141,6 +157,9 @@ class TrackerRollout:
                     reference._body_quat_w[command.time_steps][:, self.root_body],
                     reference._body_pos_w[command.time_steps][:, self.key_bodies],
                 )
+                executed[command.time_steps[active]] = torch.cat(
+                    [data.root_link_pos_w - origins, data.root_link_quat_w, data.joint_pos], dim=-1
+                )[active]
                 joint_error += torch.where(active, q_error, 0.0)
                 body_error += torch.where(active, p_error, 0.0)
                 steps += active.float()
@@ -153,22 +172,26 @@ class TrackerRollout:
                     clip, int(steps[i]), bool(fell[i]), float(joint_error[i]) / count, float(body_error[i]) / count
                 )
             )
-        return results
+        return TrackingRun(results, executed.cpu().numpy().astype(np.float32))
 
     def hold(self, latents, steps: int) -> HeldRollout:
-        """Each env holds ``latents[e]`` ``(E, d)`` for ``steps`` control steps from the first corpus frame."""
+        """Each env holds ``latents[e]`` (``(E, d)``) for ``steps`` control steps from the first
+        corpus frame, or follows a schedule ``latents[e, t]`` (``(E, steps, d)``: step ``t`` acts on
+        the latent of step ``t``)."""
         import torch
         from mjlab.utils.lab_api.math import quat_apply
 
         env, command = self.env, self.command
         robot = self.robot
         latents = torch.as_tensor(latents, dtype=torch.float32, device=self.device)
-        if latents.shape[0] != env.num_envs:
-            raise InputError(f"hold: {latents.shape[0]} latents for {env.num_envs} envs")
+        if latents.ndim == 2:
+            latents = latents[:, None].expand(-1, steps, -1)
+        if latents.shape[:2] != (env.num_envs, steps):
+            raise InputError(f"hold: latents {tuple(latents.shape)} for {env.num_envs} envs x {steps} steps")
         command.held_latent = None
         with torch.inference_mode():
             obs, _ = env.reset()
-            command.held_latent = latents
+            command.held_latent = latents[:, 0]
             obs = env.get_observations()
         names = list(self.robot_entity.body_names)
         present = [i for i in range(8) if robot.key_body_ids[i] >= 0]
@@ -177,11 +200,14 @@ class TrackerRollout:
         shape = (env.num_envs, steps)
         root_pos, root_quat = np.zeros((*shape, 3)), np.zeros((*shape, 4))
         keys = np.full((*shape, 8, 3), np.nan)
+        joint_pos, joint_vel = np.zeros((*shape, len(robot.joint_names))), np.zeros((*shape, len(robot.joint_names)))
         fell_at = np.full(env.num_envs, steps)
 
         with torch.inference_mode():
             for t in range(steps):
-                obs, _, _, _ = env.step(self.policy(obs))
+                actions = self.policy(obs)
+                command.held_latent = latents[:, min(t + 1, steps - 1)]  # what the next observation carries
+                obs, _, _, _ = env.step(actions)
                 terminated = env.unwrapped.termination_manager.terminated.cpu().numpy()
                 fell_at = np.where(terminated & (fell_at == steps), t, fell_at)
                 data = self.robot_entity.data
@@ -190,8 +216,10 @@ class TrackerRollout:
                 quat = data.body_link_quat_w[:, body_index]
                 points = data.body_link_pos_w[:, body_index] + quat_apply(quat, offsets.expand(env.num_envs, -1, -1))
                 keys[:, t, present] = points.cpu().numpy()
+                joint_pos[:, t] = data.joint_pos.cpu().numpy()
+                joint_vel[:, t] = data.joint_vel.cpu().numpy()
         command.held_latent = None
-        return HeldRollout(root_pos, root_quat, keys, fell_at)
+        return HeldRollout(root_pos, root_quat, keys, fell_at, joint_pos, joint_vel)
 
     def close(self) -> None:
         self.env.close()

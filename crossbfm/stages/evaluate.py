@@ -37,7 +37,13 @@ from crossbfm.pipeline.stage import Params, Stage, StageContext, UnitRecord, Uni
 TRACKING = "tracking"
 PROBE = "probe"
 REWARD = "reward"
-MODES = (TRACKING, REWARD, PROBE)
+GOAL = "goal"
+MODES = (TRACKING, GOAL, REWARD, PROBE)
+POLICY_MODES = (TRACKING, GOAL, REWARD)
+"""Modes that roll a tracker out; goal and reward prompting need the latent-conditioned one."""
+GOAL_PARAMS = ("goal_sequences", "goals_per_sequence", "goal_steps", "goal_transition_steps")
+ROLLOUT_FILE = "rollout.npz"
+"""A tracking unit's executed ``qpos`` per feed on its ``reference.npz`` rows (the viewer reads it)."""
 FEEDS = ("oracle", "encoder", "random_held", "random_shuffled")
 """What the latent-conditioned policy is fed in tracking."""
 SPLITS = ("train", "validation")
@@ -52,6 +58,13 @@ class EvaluateParams(Params):
     probe_epochs: int = 200
     hold_steps: int = 300
     """Control steps each reward prompt is held (the paper's 300 = 6 s); scored on the second half."""
+    goal_sequences: int = 4
+    """Goal reaching: envs, each reaching its own sequence of goals (as many again hold random latents)."""
+    goals_per_sequence: int = 3
+    goal_steps: int = 150
+    """Control steps each goal is prompted (3 s at 50 Hz), its transition included."""
+    goal_transition_steps: int = 25
+    """Control steps of the on-sphere interpolation into the next goal (0.5 s)."""
     threads: int = 1
 
 
@@ -61,19 +74,25 @@ class EvaluateStage(Stage):
     inputs = ("ingest", "retarget", "align", "label", "encoder", "tracker")
     libraries = ("numpy", "torch", "mujoco", "mjlab", "mujoco-warp", "warp-lang", "rsl-rl-lib")
     description = "closed-loop tracking (4 latent feeds) and reward prompting with the trackers, decoding probe, report"
-    unit_scoped_params = ("modes",)
+    unit_scoped_params = ("modes", *GOAL_PARAMS)
+    """The goal parameters reach only the goal units, through their fingerprint."""
 
     def validate(self, ctx: StageContext) -> None:
         p: EvaluateParams = ctx.params
         bad = sorted(set(p.modes) - set(MODES))
         if bad or not p.modes:
-            raise ConfigError(
-                f"evaluate.modes {list(p.modes)}: choose from {list(MODES)} (goal reaching: not built yet)"
-            )
+            raise ConfigError(f"evaluate.modes {list(p.modes)}: choose from {list(MODES)}")
         if p.hold_steps < 2 or p.probe_epochs < 1:
             raise ConfigError(
                 f"evaluate.hold_steps >= 2 and evaluate.probe_epochs >= 1 needed; got {p.hold_steps}, {p.probe_epochs}"
             )
+        if GOAL in p.modes:
+            if p.goal_sequences < 1 or p.goals_per_sequence < 1:
+                raise ConfigError(
+                    f"evaluate.goal_sequences and evaluate.goals_per_sequence must be >= 1; "
+                    f"got {p.goal_sequences}, {p.goals_per_sequence}"
+                )
+            _goal_schedule(p)
         if "unified" not in ctx.input("encoder").unit_names:
             raise InputError("evaluate needs the encoder stage's 'unified' variant (encoder.unified = true)")
 
@@ -99,9 +118,9 @@ class EvaluateStage(Stage):
             for tracker in ctx.input("tracker").unit_names:
                 if tracker.split("__")[0] != robot:
                     continue
-                modes = [m for m in (TRACKING, REWARD) if m in p.modes]
+                modes = [m for m in POLICY_MODES if m in p.modes]
                 if tracker.split("__")[1] != "latent":
-                    modes = [m for m in modes if m != REWARD]  # prompting needs the latent-conditioned policy
+                    modes = [TRACKING] if TRACKING in modes else []  # prompting needs the latent-conditioned policy
                 for mode in modes:
                     mode_reads = {**reads, "tracker": (tracker,)}
                     if mode == REWARD:  # the source side prompts from G1's states
@@ -112,6 +131,7 @@ class EvaluateStage(Stage):
                         UnitSpec(
                             f"{tracker}__{mode}",
                             reads=mode_reads,
+                            fingerprint={"goal": {k: getattr(p, k) for k in GOAL_PARAMS}} if mode == GOAL else {},
                             labels={"robot": robot, "tracker": tracker, "mode": mode},
                         )
                     )
@@ -126,6 +146,8 @@ class EvaluateStage(Stage):
             metrics = _probe(ctx, unit.labels["robot"])
         elif unit.labels["mode"] == REWARD:
             metrics = _reward(ctx, unit.labels["robot"], unit.labels["tracker"], out_dir)
+        elif unit.labels["mode"] == GOAL:
+            metrics = _goal(ctx, unit.labels["robot"], unit.labels["tracker"], out_dir)
         else:
             metrics = _tracking(ctx, unit.labels["robot"], unit.labels["tracker"], out_dir)
         metrics["skipped_clips"] = skipped_clips(ctx)
@@ -170,6 +192,7 @@ def _split(ctx: StageContext) -> dict[str, tuple[str, ...]]:
 
 def _tracking(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> dict:
     from crossbfm.evaluate.rollout import TrackerRollout, summarise
+    from crossbfm.release.motion_npz import write_npz
     from crossbfm.robots import compile_robot
     from crossbfm.stages.tracker import build_references, resolve_device
     from crossbfm.tracker.corpus import write_corpus
@@ -192,15 +215,18 @@ def _tracking(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -
         )
         oracle = rollout.latent_table.clone()
         result: dict = {"robot": robot_name, "tracker": tracker, "conditioning": rollout.conditioning, "feeds": {}}
+        executed = {}
         for feed, table in feeds.items():
             if table is not None:
                 rollout.latent_table[:] = table
-            per_clip = rollout.run()
+            run = rollout.run()
             rollout.latent_table[:] = oracle
-            result["feeds"][feed] = {split: summarise(per_clip, list(names)) for split, names in splits.items()}
-            result["feeds"][feed]["per_clip"] = [r.__dict__ for r in per_clip]
+            result["feeds"][feed] = {split: summarise(run.clips, list(names)) for split, names in splits.items()}
+            result["feeds"][feed]["per_clip"] = [r.__dict__ for r in run.clips]
+            executed[f"qpos_{feed}"] = run.qpos
     finally:
         rollout.close()
+    write_npz(out_dir / ROLLOUT_FILE, executed)
     tracker_metrics = json.loads((tracker_entry.unit_dir(tracker) / "metrics.json").read_text())
     result["budget"] = tracker_metrics["budget"]
     return result
@@ -249,6 +275,7 @@ def _reward(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> 
     from crossbfm.evaluate.features import RewardFeatures, motion_features
     from crossbfm.evaluate.prompts import reward_prompts
     from crossbfm.evaluate.reward_eval import evaluate_prompts
+    from crossbfm.evaluate.reward_suite import TASKS, applicable
     from crossbfm.evaluate.rollout import TrackerRollout
     from crossbfm.robots import compile_robot
     from crossbfm.stages.label import LABELS_FILE
@@ -278,9 +305,11 @@ def _reward(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> 
     source = reward_prompts(source_latents, g1_features, G1_ARM_BANDS)
     corpus = out_dir / "reference.npz"
     write_corpus(corpus, build_references(ctx, robot, clips[:1]))  # the start pose: the first train clip's first frame
+    not_applicable = [t.name for t in TASKS if not applicable(t, target_features)]
     tasks = [t for t in target if target[t] is not None and source.get(t) is not None]
     if not tasks:
-        return {"robot": robot_name, "tracker": tracker, "reward": {"tasks": {}, "not_prompted": sorted(target)}}
+        reward = {"tasks": {}, "not_prompted": sorted(set(target) - set(not_applicable)), "not_applicable": not_applicable}
+        return {"robot": robot_name, "tracker": tracker, "reward": reward}
     rollout = TrackerRollout(
         robot,
         ctx.input("tracker").unit_dir(tracker) / "policy.pt",
@@ -294,10 +323,104 @@ def _reward(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> 
         result = evaluate_prompts(rollout, source, target, bands, robot.key_present, steps=ctx.params.hold_steps)
     finally:
         rollout.close()
+    result["not_prompted"] = sorted(set(result["not_prompted"]) - set(not_applicable))  # no cached frame rewarded
+    result["not_applicable"] = not_applicable  # the robot lacks the key bodies the task reads: not scored
     if bands is not None:
         (out_dir / "bands.md").write_text(bands_table({robot_name: bands}) + "\n")
     budget = json.loads((ctx.input("tracker").unit_dir(tracker) / "metrics.json").read_text())["budget"]
     return {"robot": robot_name, "tracker": tracker, "reward": result, "budget": budget}
+
+
+def _goal_schedule(p: EvaluateParams):
+    from crossbfm.evaluate.goal import GoalSchedule
+    from crossbfm.tracker.task import CONTROL_RATE_HZ
+
+    try:
+        return GoalSchedule(p.goal_steps, p.goal_transition_steps, window_steps=round(CONTROL_RATE_HZ))  # 1 s
+    except ConfigError as error:
+        raise ConfigError(f"evaluate.goal_steps / evaluate.goal_transition_steps: {error} (the scored window is 1 s)") from None
+
+
+def _goal(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> dict:
+    """Goal reaching from standing: per env a sequence of validation goal poses, each prompted by the
+    robot's encoder on the window ending at it; as many envs again with random latents (baseline)."""
+    import numpy as np
+
+    from crossbfm.datasets.robot_motion import read_robot_motion
+    from crossbfm.evaluate.goal import draw_goals, goal_errors, latent_schedule, peak_joint_accelerations, standing_reference
+    from crossbfm.evaluate.probe import random_latents
+    from crossbfm.evaluate.rollout import TrackerRollout
+    from crossbfm.robots import compile_robot
+    from crossbfm.stages.retarget import MOTION_FILE
+    from crossbfm.stages.tracker import encode_clip, resolve_device, unified_encoder
+    from crossbfm.tracker.corpus import write_corpus
+    from crossbfm.tracker.task import CONTROL_RATE_HZ
+
+    p: EvaluateParams = ctx.params
+    schedule = _goal_schedule(p)
+    robot = compile_robot(robot_name)
+    clips = _split(ctx)["validation"]
+    retarget = ctx.input("retarget")
+    motions = [read_robot_motion(retarget.unit_dir(unit_name(c, robot_name)) / MOTION_FILE) for c in clips]
+    encoder = unified_encoder(ctx)
+    sequences, per_sequence = p.goal_sequences, p.goals_per_sequence
+    drawn = draw_goals([m.num_frames for m in motions], encoder[1] - 1, sequences * per_sequence, p.seed)
+    encoded = {c: encode_clip(ctx, encoder, clips[c], robot_name) for c in sorted({c for c, _ in drawn})}
+    goal_latents = np.stack([encoded[c][f] for c, f in drawn]).reshape(sequences, per_sequence, -1)
+    goal_joints = np.stack([motions[c].joint_pos_rad[f] for c, f in drawn]).reshape(sequences, per_sequence, -1)
+    feeds = {"encoder": goal_latents, "random": random_latents(sequences * per_sequence, seed=p.seed).reshape(goal_latents.shape)}
+    plan = np.stack([latent_schedule(goals, schedule) for feed in feeds.values() for goals in feed])
+    steps = schedule.total_steps(per_sequence)
+    corpus = out_dir / "standing.npz"
+    write_corpus(corpus, [standing_reference(robot, goal_latents[0, 0])])
+    rollout = TrackerRollout(
+        robot,
+        ctx.input("tracker").unit_dir(tracker) / "policy.pt",
+        corpus,
+        device=resolve_device(p.device),
+        num_envs=len(plan),
+        prompting=True,
+        episode_steps=steps,
+    )
+    try:
+        held = rollout.hold(plan, steps)
+    finally:
+        rollout.close()
+    standing = robot.standing_qpos[robot.joint_qpos_adr]
+    result: dict = {"feeds": {}}
+    for f, feed in enumerate(feeds):
+        goals, transitions = [], []
+        for s in range(sequences):
+            env = f * sequences + s
+            errors = goal_errors(held.joint_pos[env], goal_joints[s], schedule, int(held.fell_at[env]))
+            peaks = peak_joint_accelerations(held.joint_vel[env], schedule, per_sequence, 1.0 / CONTROL_RATE_HZ, int(held.fell_at[env]))
+            for k, error in enumerate(errors):
+                clip, frame = drawn[s * per_sequence + k]
+                goals.append({"sequence": s, "goal": k, "clip": clips[clip], "frame": frame, "joint_mae_rad": float(error)})
+            transitions += [{"sequence": s, "goal": k + 1, "peak_joint_acc_rad_s2": float(v)} for k, v in enumerate(peaks)]
+        maes = np.array([g["joint_mae_rad"] for g in goals])
+        peaks = np.array([t["peak_joint_acc_rad_s2"] for t in transitions])
+        fell = held.fell_at[f * sequences : (f + 1) * sequences] < steps
+        result["feeds"][feed] = {
+            "joint_mae_rad": float(np.nanmean(maes)) if np.isfinite(maes).any() else None,
+            "scored_goals": int(np.isfinite(maes).sum()),
+            "fall_rate": float(fell.mean()),
+            "falls": int(fell.sum()),
+            "peak_joint_acc_rad_s2": float(np.nanmax(peaks)) if np.isfinite(peaks).any() else None,
+            "mean_peak_joint_acc_rad_s2": float(np.nanmean(peaks)) if np.isfinite(peaks).any() else None,
+            "goals": goals,
+            "transitions": transitions,
+        }
+    result.update(
+        num_goals=sequences * per_sequence,
+        sequences=sequences,
+        goal_steps=schedule.goal_steps,
+        transition_steps=schedule.transition_steps,
+        window_steps=schedule.window_steps,
+        standing_joint_mae_rad=float(np.abs(goal_joints - standing).mean()),
+    )
+    budget = json.loads((ctx.input("tracker").unit_dir(tracker) / "metrics.json").read_text())["budget"]
+    return {"robot": robot_name, "tracker": tracker, "goal": result, "budget": budget}
 
 
 def _probe(ctx: StageContext, robot: str) -> dict:
@@ -340,10 +463,14 @@ def _probe(ctx: StageContext, robot: str) -> dict:
     return {"robot": robot, "probe": errors, "probe_epochs": p.probe_epochs}
 
 
+PER_ITEM_KEYS = ("per_clip", "goals", "transitions")
+"""Per-clip / per-goal lists: in the unit's ``metrics.json``, not in the manifest."""
+
+
 def _finite(value):
     """Metrics for the manifest (canonical JSON allows no NaN): NaN becomes None."""
     if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items() if k != "per_clip"}
+        return {k: _finite(v) for k, v in value.items() if k not in PER_ITEM_KEYS}
     if isinstance(value, list):
         return [_finite(v) for v in value]
     if isinstance(value, float) and value != value:
