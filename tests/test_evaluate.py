@@ -1,4 +1,5 @@
-"""The evaluate stage: tracking metrics by hand, the stage end to end on a small real store, refusals."""
+"""The evaluate stage: tracking metrics by hand, the stage end to end on a small real store (goal
+reaching and the viewer's rollout beside its reference included), refusals."""
 
 from __future__ import annotations
 
@@ -29,6 +30,10 @@ EVALUATE = {
     "tracker.iterations": 2,
     "evaluate.probe_epochs": 30,
     "evaluate.hold_steps": 40,
+    "evaluate.goal_sequences": 1,
+    "evaluate.goals_per_sequence": 2,
+    "evaluate.goal_steps": 60,
+    "evaluate.goal_transition_steps": 10,
 }
 
 
@@ -96,11 +101,14 @@ def test_evaluate_writes_every_table_with_its_budget(evaluated):
     names = set(entry.unit_names)
     for robot in ("g1", "t1"):
         assert {f"{robot}__probe", f"{robot}__latent__seed0__tracking", f"{robot}__joint__seed0__tracking"} <= names
-        assert f"{robot}__latent__seed0__reward" in names and f"{robot}__joint__seed0__reward" not in names
+        for mode in ("reward", "goal"):  # prompting needs the latent-conditioned tracker
+            assert f"{robot}__latent__seed0__{mode}" in names and f"{robot}__joint__seed0__{mode}" not in names
     report = entry.file("report.md").read_text()
     for heading in (
         "## Tracking, validation clips",
         "## Tracking, train clips",
+        "## Generalisation",
+        "## Goal reaching",
         "## Reward prompting",
         "## Decoding probe",
     ):
@@ -117,7 +125,8 @@ def test_evaluate_writes_every_table_with_its_budget(evaluated):
     reward = json.loads((entry.unit_dir("t1__latent__seed0__reward") / "metrics.json").read_text())["reward"]
     for row in reward["tasks"].values():
         assert 0.0 <= row["source"] <= 1.0 and 0.0 <= row["target"] <= 1.0
-    assert len(reward["tasks"]) + len(reward["not_prompted"]) == 41
+    assert len(reward["tasks"]) + len(reward["not_prompted"]) + len(reward["not_applicable"]) == 41
+    assert reward["not_applicable"] == []  # T1 has arm tips and knees: every task applies
 
 
 def test_probe_decodes_more_pose_from_z_star_than_from_random_latents(evaluated):
@@ -136,3 +145,97 @@ def test_a_tracker_from_another_robot_is_refused_naming_both(evaluated):
     t1_corpus = evaluate.unit_dir("t1__latent__seed0__tracking") / "reference.npz"
     with pytest.raises(InputError, match=r"trained for robot 'g1'.*not for robot 't1'"):
         TrackerRollout(compile_robot("t1"), g1_policy, t1_corpus)
+
+
+def test_goal_reaching_scores_each_goal_from_standing(evaluated):
+    from crossbfm.datasets.robot_motion import read_robot_motion
+    from crossbfm.stages.encoder import read_split
+
+    retarget = evaluated.entry("retarget")
+    _, validation, _ = read_split(evaluated.entry("ingest").file("catalog.json"))
+    for robot_name in ("g1", "t1"):
+        unit = evaluated.entry("evaluate").unit_dir(f"{robot_name}__latent__seed0__goal")
+        goal = json.loads((unit / "metrics.json").read_text())["goal"]
+        assert (goal["num_goals"], goal["goal_steps"], goal["transition_steps"], goal["window_steps"]) == (
+            2,
+            60,
+            10,
+            50,
+        )
+        assert set(goal["feeds"]) == {"encoder", "random"}
+        goals = goal["feeds"]["encoder"]["goals"]
+        assert [g["goal"] for g in goals] == [0, 1]
+        assert {g["clip"] for g in goals} <= set(validation)
+        robot = compile_robot(robot_name)
+        standing = robot.standing_qpos[robot.joint_qpos_adr]
+        poses = []
+        for g in goals:
+            assert g["frame"] >= 63  # a full 64-frame encoder window ends at the goal pose
+            motion = read_robot_motion(retarget.unit_dir(f"{g['clip']}__{robot_name}") / "motion.mcap")
+            poses.append(motion.joint_pos_rad[g["frame"]])
+        assert goal["standing_joint_mae_rad"] == pytest.approx(np.abs(np.array(poses) - standing).mean(), rel=1e-9)
+        for feed in goal["feeds"].values():
+            assert 0 <= feed["fall_rate"] <= 1 and feed["scored_goals"] <= 2
+            scored = [g["joint_mae_rad"] for g in feed["goals"] if g["joint_mae_rad"] == g["joint_mae_rad"]]
+            assert len(scored) == feed["scored_goals"] and all(0 < e < 3 for e in scored)
+            peaks = [t["peak_joint_acc_rad_s2"] for t in feed["transitions"]]
+            assert len(peaks) == 1 and all(p != p or p >= 0 for p in peaks)  # NaN: fell before the switch ended
+
+
+def test_view_shows_each_rollout_beside_its_reference(evaluated, tmp_path):
+    import mujoco
+    from test_viewer import _column, _read_rrd, _toml
+    from typer.testing import CliRunner
+
+    from crossbfm.pipeline.cli import app
+    from crossbfm.stages.encoder import read_split
+
+    clip = read_split(evaluated.entry("ingest").file("catalog.json"))[1][0]  # a validation clip
+    out = tmp_path / "rollout.rrd"
+    sets = [arg for key, value in EVALUATE.items() for arg in ("--set", f"{key}={_toml(value)}")]
+    result = CliRunner().invoke(
+        app,
+        [
+            "view",
+            "--clip",
+            clip,
+            "-r",
+            "t1",
+            "--rollout",
+            "encoder",
+            "--save",
+            str(out),
+            "-w",
+            str(evaluated.workspace),
+            *sets,
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert "t1__latent__seed0__encoder" in result.output and "t1__joint__seed0__reference" in result.output
+    chunks = _read_rrd(out)
+    for name in ("t1__latent__seed0__encoder", "t1__joint__seed0__reference"):
+        assert any(e.startswith(f"/world/{name}/") for e in chunks) and f"/rollout_joint_error/{name}" in chunks
+    assert any(e.startswith("/world/t1/") for e in chunks) and not any(e.startswith("/world/g1") for e in chunks)
+    # the rollout's bodies are MuJoCo FK of the qpos the evaluate stage recorded, on the clip's timeline
+    unit = evaluated.entry("evaluate").unit_dir("t1__latent__seed0__tracking")
+    with np.load(unit / "reference.npz") as reference, np.load(unit / "rollout.npz") as executed:
+        row = int(reference["clip_start"][list(reference["clip_names"]).index(clip)])
+        qpos = executed["qpos_encoder"][row : row + 40].astype(np.float64)
+        joint_ref = reference["joint_pos"][row : row + 40]
+    robot = compile_robot("t1")
+    data = mujoco.MjData(robot.model)
+    batches = chunks["/world/t1__latent__seed0__encoder/Trunk"]
+    times = _column(batches, "time").astype(np.int64)  # duration [ns]
+    frames = _column(batches, "frame").astype(np.int64)
+    translations = np.array(_column(batches, "Transform3D:translation").tolist(), dtype=np.float64).reshape(-1, 3)
+    for step in (0, 17, len(times) - 1 if len(times) < 40 else 39):
+        index = int(np.flatnonzero(times == round(step * 1e9 / 50))[0])
+        assert frames[index] == step * 30 // 50
+        data.qpos[:] = qpos[step]
+        mujoco.mj_kinematics(robot.model, data)
+        np.testing.assert_allclose(translations[index], data.xpos[robot.model.body("Trunk").id], atol=1e-5)
+    errors = np.array(
+        _column(chunks["/rollout_joint_error/t1__latent__seed0__encoder"], "Scalars:scalars").tolist()
+    ).reshape(-1)
+    count = min(len(errors), 40)
+    np.testing.assert_allclose(errors[:count], np.abs(qpos[:count, 7:] - joint_ref[:count]).mean(axis=1), atol=1e-6)

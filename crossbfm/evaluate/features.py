@@ -78,6 +78,12 @@ class RewardFeatures:
         return self.left_arm_tip_height_m is not None and self.right_arm_tip_height_m is not None
 
     @property
+    def arm_tip_heights_m(self) -> np.ndarray | None:
+        """``(2T,)`` both wrists' heights [m] (the distribution arm bands are transported on), or ``None``."""
+        tips = [h for h in (self.left_arm_tip_height_m, self.right_arm_tip_height_m) if h is not None]
+        return np.concatenate(tips) if tips else None
+
+    @property
     def has_knees(self) -> bool:
         return self.left_knee_height_m is not None and self.right_knee_height_m is not None
 

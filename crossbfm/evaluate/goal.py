@@ -40,7 +40,11 @@ class GoalSchedule:
     """Last steps of each goal that are scored (one second)."""
 
     def __post_init__(self) -> None:
-        if self.transition_steps < 0 or self.window_steps < 1 or self.goal_steps < self.transition_steps + self.window_steps:
+        if (
+            self.transition_steps < 0
+            or self.window_steps < 1
+            or self.goal_steps < self.transition_steps + self.window_steps
+        ):
             raise ConfigError(
                 f"goal schedule: need goal_steps >= transition_steps + window_steps with transition_steps >= 0 "
                 f"and window_steps >= 1; got {self.goal_steps}, {self.transition_steps}, {self.window_steps}"
@@ -75,7 +79,9 @@ def draw_goals(clip_lengths: Sequence[int], first_frame: int, count: int, seed: 
     return [pool[i] for i in chosen]
 
 
-def slerp_on_sphere(start: np.ndarray, end: np.ndarray, fractions: np.ndarray, radius: float = LATENT_RADIUS) -> np.ndarray:
+def slerp_on_sphere(
+    start: np.ndarray, end: np.ndarray, fractions: np.ndarray, radius: float = LATENT_RADIUS
+) -> np.ndarray:
     """``(len(fractions), d)`` points along the great circle from ``start`` to ``end`` (``(d,)``
     each, any non-zero norm) on the sphere of ``radius``; fraction 0 is ``start``'s direction, 1 ``end``'s."""
     from scipy.spatial import geometric_slerp
@@ -110,7 +116,9 @@ def goal_errors(joint_pos: np.ndarray, goal_joint_pos: np.ndarray, schedule: Goa
     if joint_pos.ndim != 2 or goals.ndim != 2 or joint_pos.shape[1] != goals.shape[1]:
         raise InputError(f"goal errors need joints (T, n) and goals (G, n), got {joint_pos.shape} and {goals.shape}")
     if len(joint_pos) < schedule.total_steps(len(goals)):
-        raise InputError(f"{len(goals)} goals of {schedule.goal_steps} steps need {schedule.total_steps(len(goals))} steps, got {len(joint_pos)}")
+        raise InputError(
+            f"{len(goals)} goals of {schedule.goal_steps} steps need {schedule.total_steps(len(goals))} steps, got {len(joint_pos)}"
+        )
     errors = np.full(len(goals), np.nan)
     for g, goal in enumerate(goals):
         window = schedule.scored_window(g)
@@ -119,7 +127,9 @@ def goal_errors(joint_pos: np.ndarray, goal_joint_pos: np.ndarray, schedule: Goa
     return errors
 
 
-def peak_joint_accelerations(joint_vel: np.ndarray, schedule: GoalSchedule, num_goals: int, dt_s: float, fell_at: int) -> np.ndarray:
+def peak_joint_accelerations(
+    joint_vel: np.ndarray, schedule: GoalSchedule, num_goals: int, dt_s: float, fell_at: int
+) -> np.ndarray:
     """``(G - 1,)`` peak ``|q̇_t - q̇_{t-1}| / dt_s`` [rad/s^2] over joints and the steps of each
     switch (:meth:`GoalSchedule.transition_window`) in ``joint_vel`` ``(T, n)`` [rad/s]; ``NaN``
     where the robot fell before the transition ended."""

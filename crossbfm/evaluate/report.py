@@ -94,7 +94,13 @@ def goal_rows(rows: Mapping[str, Mapping]) -> list[dict]:
             "standing_joint_mae_rad": goal["standing_joint_mae_rad"],
         }
         for feed, figures in goal["feeds"].items():
-            for metric in ("joint_mae_rad", "scored_goals", "fall_rate", "peak_joint_acc_rad_s2", "mean_peak_joint_acc_rad_s2"):
+            for metric in (
+                "joint_mae_rad",
+                "scored_goals",
+                "fall_rate",
+                "peak_joint_acc_rad_s2",
+                "mean_peak_joint_acc_rad_s2",
+            ):
                 row[f"{feed}_{metric}"] = figures[metric]
         out.append(row)
     return out

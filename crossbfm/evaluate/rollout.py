@@ -124,7 +124,8 @@ class TrackerRollout:
         return self.command.latent_table
 
     def run(self) -> TrackingRun:
-        """Every clip from its frame 0 to its end or its first fall."""
+        """Every clip from its frame 0 to its end or its first fall: step ``k`` is scored against
+        frame ``k`` (the frame its observation carried), frames ``0 .. L - 2`` of an ``L``-frame clip."""
         import torch
 
         env, command = self.env, self.command
@@ -145,19 +146,22 @@ class TrackerRollout:
                 terminated = unwrapped.termination_manager.terminated
                 fell |= active & terminated
                 active &= ~terminated
+                # the step acted on (and mjlab's rewards score it against) the frame before the
+                # command's advance: compare the robot with that row
+                rows = command.time_steps - 1
                 frame = command.time_steps - command.clip_start[command.clip_index]
                 reference = command.motion
                 data = self.robot_entity.data
-                q_error = joint_mae(command.robot_joint_pos, command.joint_pos)
+                q_error = joint_mae(command.robot_joint_pos, reference.joint_pos[rows])
                 p_error = mpjpe_local(
                     data.root_link_pos_w,
                     data.root_link_quat_w,
                     data.body_link_pos_w[:, self.key_bodies],
-                    reference._body_pos_w[command.time_steps][:, self.root_body],
-                    reference._body_quat_w[command.time_steps][:, self.root_body],
-                    reference._body_pos_w[command.time_steps][:, self.key_bodies],
+                    reference._body_pos_w[rows][:, self.root_body],
+                    reference._body_quat_w[rows][:, self.root_body],
+                    reference._body_pos_w[rows][:, self.key_bodies],
                 )
-                executed[command.time_steps[active]] = torch.cat(
+                executed[rows[active]] = torch.cat(
                     [data.root_link_pos_w - origins, data.root_link_quat_w, data.joint_pos], dim=-1
                 )[active]
                 joint_error += torch.where(active, q_error, 0.0)

@@ -8,7 +8,15 @@ Units:
   encoder output ẑ on the reference (what a stream of it gives), (c) two random baselines: one
   random direction on the radius-16 sphere held per clip, and z* of shuffled frames. The
   joint-conditioned policy tracks the same clips. Metrics per split and feed: joint MAE [rad],
-  ``mpjpe_local`` [m], fall rate.
+  ``mpjpe_local`` [m], fall rate. The executed ``qpos`` of every feed goes to ``rollout.npz`` on
+  the rows of the unit's ``reference.npz`` (``pipeline view --rollout FEED`` shows it beside its reference).
+* ``<robot>__latent__seed<k>__goal``: goal reaching (:mod:`crossbfm.evaluate.goal`). Goal poses
+  drawn (seeded) from validation frames that end a full encoder window; z_goal = the robot's encoder
+  on that window. Each of ``goal_sequences`` envs starts standing and is prompted with its
+  ``goals_per_sequence`` goals, ``goal_steps`` each, switching by slerp on the radius-16 sphere over
+  ``goal_transition_steps``; as many envs again hold random latents on the same schedule (baseline).
+  Metrics: joint MAE to the goal over the last second before each switch, falls, peak joint
+  acceleration during the transitions; beside them the standing pose's own MAE to the goals.
 * ``<robot>__latent__seed<k>__reward``: the 41-task reward suite (:mod:`crossbfm.evaluate.reward_suite`);
   each task's target-side prompt (the robot's encoder over its cached train corpus) and source-side
   prompt (the G1 labels over G1's states) held for 300 steps, scored on the second half
@@ -16,11 +24,13 @@ Units:
 * ``<robot>__probe``: a decoder trained on the train clips maps z to the robot's pose (slot angles,
   key bodies in the heading frame); validation errors with z*, ẑ and random z (:mod:`crossbfm.evaluate.probe`).
 
+Reward tasks a robot lacks the key bodies for (arm tips, knees) are listed as not applicable, not scored.
+
 ``finalize`` writes ``report.md`` and ``report.csv``: tracking (joint vs latent, Δ_cond = latent −
 joint, the paper's gap closed = (random − inferred) / (random − oracle)), generalisation (train vs
-validation, oracle vs inferred), reward prompting (source vs target per category, gain) and the
-probe, each table with the budget its trackers came from; ``learning_curves.png`` from the trackers.
-Goal reaching (issue 12) is not built yet.
+validation, oracle vs inferred), goal reaching, reward prompting (source vs target per category,
+gain) and the probe, each table with the budget its trackers came from; ``learning_curves.png``
+from the trackers.
 """
 
 from __future__ import annotations
@@ -73,7 +83,7 @@ class EvaluateStage(Stage):
     Params = EvaluateParams
     inputs = ("ingest", "retarget", "align", "label", "encoder", "tracker")
     libraries = ("numpy", "torch", "mujoco", "mjlab", "mujoco-warp", "warp-lang", "rsl-rl-lib")
-    description = "closed-loop tracking (4 latent feeds) and reward prompting with the trackers, decoding probe, report"
+    description = "closed-loop tracking (4 latent feeds), goal reaching and reward prompting with the trackers, decoding probe, report"
     unit_scoped_params = ("modes", *GOAL_PARAMS)
     """The goal parameters reach only the goal units, through their fingerprint."""
 
@@ -291,13 +301,9 @@ def _reward(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> 
         motions = [read_robot_motion(retarget.unit_dir(unit_name(c, robot_of)) / MOTION_FILE) for c in clips]
         return RewardFeatures.concatenate([motion_features(m) for m in motions])
 
-    def arm_heights(f: RewardFeatures):
-        tips = [h for h in (f.left_arm_tip_height_m, f.right_arm_tip_height_m) if h is not None]
-        return np.concatenate(tips) if tips else None
-
     target_features, g1_features = features(robot_name), features("g1")
-    robot_arms = arm_heights(target_features)
-    bands = None if robot_arms is None else transport_bands(arm_heights(g1_features), robot_arms)
+    robot_arms = target_features.arm_tip_heights_m
+    bands = None if robot_arms is None else transport_bands(g1_features.arm_tip_heights_m, robot_arms)
     encoder = unified_encoder(ctx)
     target_latents = np.concatenate([encode_clip(ctx, encoder, c, robot_name) for c in clips])
     source_latents = np.concatenate([read_latent_labels(ctx.input("label").unit_dir(c) / LABELS_FILE) for c in clips])
@@ -308,7 +314,11 @@ def _reward(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> 
     not_applicable = [t.name for t in TASKS if not applicable(t, target_features)]
     tasks = [t for t in target if target[t] is not None and source.get(t) is not None]
     if not tasks:
-        reward = {"tasks": {}, "not_prompted": sorted(set(target) - set(not_applicable)), "not_applicable": not_applicable}
+        reward = {
+            "tasks": {},
+            "not_prompted": sorted(set(target) - set(not_applicable)),
+            "not_applicable": not_applicable,
+        }
         return {"robot": robot_name, "tracker": tracker, "reward": reward}
     rollout = TrackerRollout(
         robot,
@@ -338,7 +348,9 @@ def _goal_schedule(p: EvaluateParams):
     try:
         return GoalSchedule(p.goal_steps, p.goal_transition_steps, window_steps=round(CONTROL_RATE_HZ))  # 1 s
     except ConfigError as error:
-        raise ConfigError(f"evaluate.goal_steps / evaluate.goal_transition_steps: {error} (the scored window is 1 s)") from None
+        raise ConfigError(
+            f"evaluate.goal_steps / evaluate.goal_transition_steps: {error} (the scored window is 1 s)"
+        ) from None
 
 
 def _goal(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> dict:
@@ -346,13 +358,22 @@ def _goal(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> di
     robot's encoder on the window ending at it; as many envs again with random latents (baseline)."""
     import numpy as np
 
+    from crossbfm.datasets.canonical import read_canonical
     from crossbfm.datasets.robot_motion import read_robot_motion
-    from crossbfm.evaluate.goal import draw_goals, goal_errors, latent_schedule, peak_joint_accelerations, standing_reference
+    from crossbfm.encoder.streaming import encode_sequence
+    from crossbfm.evaluate.goal import (
+        draw_goals,
+        goal_errors,
+        latent_schedule,
+        peak_joint_accelerations,
+        standing_reference,
+    )
     from crossbfm.evaluate.probe import random_latents
     from crossbfm.evaluate.rollout import TrackerRollout
     from crossbfm.robots import compile_robot
+    from crossbfm.stages.align import CANONICAL_FILE
     from crossbfm.stages.retarget import MOTION_FILE
-    from crossbfm.stages.tracker import encode_clip, resolve_device, unified_encoder
+    from crossbfm.stages.tracker import resolve_device, unified_encoder
     from crossbfm.tracker.corpus import write_corpus
     from crossbfm.tracker.task import CONTROL_RATE_HZ
 
@@ -365,10 +386,19 @@ def _goal(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> di
     encoder = unified_encoder(ctx)
     sequences, per_sequence = p.goal_sequences, p.goals_per_sequence
     drawn = draw_goals([m.num_frames for m in motions], encoder[1] - 1, sequences * per_sequence, p.seed)
-    encoded = {c: encode_clip(ctx, encoder, clips[c], robot_name) for c in sorted({c for c, _ in drawn})}
-    goal_latents = np.stack([encoded[c][f] for c, f in drawn]).reshape(sequences, per_sequence, -1)
+    model, window = encoder
+    canonical = {
+        c: read_canonical(ctx.input("align").unit_dir(unit_name(clips[c], robot_name)) / CANONICAL_FILE)
+        for c in sorted({c for c, _ in drawn})
+    }
+    windows = [canonical[c][f - window + 1 : f + 1] for c, f in drawn]  # the window ending at the goal pose
+    goal_latents = np.stack([encode_sequence(model, w, context_frames=window)[-1] for w in windows])
+    goal_latents = goal_latents.reshape(sequences, per_sequence, -1)
     goal_joints = np.stack([motions[c].joint_pos_rad[f] for c, f in drawn]).reshape(sequences, per_sequence, -1)
-    feeds = {"encoder": goal_latents, "random": random_latents(sequences * per_sequence, seed=p.seed).reshape(goal_latents.shape)}
+    feeds = {
+        "encoder": goal_latents,
+        "random": random_latents(sequences * per_sequence, seed=p.seed).reshape(goal_latents.shape),
+    }
     plan = np.stack([latent_schedule(goals, schedule) for feed in feeds.values() for goals in feed])
     steps = schedule.total_steps(per_sequence)
     corpus = out_dir / "standing.npz"
@@ -393,11 +423,17 @@ def _goal(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> di
         for s in range(sequences):
             env = f * sequences + s
             errors = goal_errors(held.joint_pos[env], goal_joints[s], schedule, int(held.fell_at[env]))
-            peaks = peak_joint_accelerations(held.joint_vel[env], schedule, per_sequence, 1.0 / CONTROL_RATE_HZ, int(held.fell_at[env]))
+            peaks = peak_joint_accelerations(
+                held.joint_vel[env], schedule, per_sequence, 1.0 / CONTROL_RATE_HZ, int(held.fell_at[env])
+            )
             for k, error in enumerate(errors):
                 clip, frame = drawn[s * per_sequence + k]
-                goals.append({"sequence": s, "goal": k, "clip": clips[clip], "frame": frame, "joint_mae_rad": float(error)})
-            transitions += [{"sequence": s, "goal": k + 1, "peak_joint_acc_rad_s2": float(v)} for k, v in enumerate(peaks)]
+                goals.append(
+                    {"sequence": s, "goal": k, "clip": clips[clip], "frame": frame, "joint_mae_rad": float(error)}
+                )
+            transitions += [
+                {"sequence": s, "goal": k + 1, "peak_joint_acc_rad_s2": float(v)} for k, v in enumerate(peaks)
+            ]
         maes = np.array([g["joint_mae_rad"] for g in goals])
         peaks = np.array([t["peak_joint_acc_rad_s2"] for t in transitions])
         fell = held.fell_at[f * sequences : (f + 1) * sequences] < steps

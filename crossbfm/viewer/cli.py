@@ -15,6 +15,7 @@ def view(
     clip: Annotated[str | None, typer.Option(help="Clip to show (default: the first ingested clip).")] = None,
     robots: Annotated[list[str] | None, typer.Option("--robots", "-r", help="Robots to show: repeat or comma-separate (default: all retargeted).")] = None,
     save: Annotated[Path | None, typer.Option(help="Write the recording to this .rrd instead of opening a viewer.")] = None,
+    rollout: Annotated[str | None, typer.Option(help="Also show each robot's evaluated trackers beside it: the latent-conditioned ones fed this latent (oracle, encoder, random_held, random_shuffled) and the joint-conditioned ones.")] = None,
     workspace: Workspace = DEFAULT_WORKSPACE,
     config: ConfigFile = None,
     set_: Sets = None,
@@ -24,10 +25,11 @@ def view(
 
     pipeline = open_from_options(workspace, config, set_)
     chosen = tuple(name for value in robots or () for name in value.split(",") if name)
-    clip_view = load_view_clip(pipeline, clip, chosen)
+    clip_view = load_view_clip(pipeline, clip, chosen, rollout_feed=rollout)
     written = show_clip(clip_view, save)
     where = f"saved {written}" if written else "opened in the rerun viewer"
-    typer.echo(f"clip {clip_view.clip}: {clip_view.num_frames} frames, human + {', '.join(clip_view.robots)}; {where}")
+    shown = ", ".join([*clip_view.robots, *clip_view.rollouts])
+    typer.echo(f"clip {clip_view.clip}: {clip_view.num_frames} frames, human + {shown}; {where}")
 
 
 def register(app: typer.Typer) -> None:

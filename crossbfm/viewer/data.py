@@ -3,12 +3,14 @@
 :func:`load_view_clip` gathers, for one clip, the human skeleton (ingest), each robot's ``qpos``
 (retarget), its joint-slot angles (align's canonical frames, when built) and the per-frame cosine
 between the encoder's latent and the G1 label (when the label and encoder stages are built).
-Every array is on the human clip's timeline (``T`` frames).
+Every array is on the human clip's timeline (``T`` frames), except the trackers' closed-loop
+rollouts (:class:`RolloutTrack`, from the evaluate stage's tracking units, on request), which
+are at the control rate.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -38,10 +40,32 @@ class RobotTrack:
 
 
 @dataclass(frozen=True)
+class RolloutTrack:
+    """A tracker's closed-loop rollout of the clip (an evaluate tracking unit's ``rollout.npz``).
+
+    Attributes:
+        name: ``<robot>__<conditioning>__seed<k>__<feed>``, its entity under ``/world``.
+        robot: The robot it drives (its reference is that robot's retargeted motion).
+        rate_hz: Control rate; step ``k`` is at ``k / rate_hz`` s on the clip's timeline.
+        qpos: ``(K, nq)`` executed, from step 0 to the clip's end or the fall.
+        joint_error_rad: ``(K,)`` mean over joints of ``|q - q_ref|`` against the reference it tracked.
+        fell: Whether the rollout ended in a fall.
+    """
+
+    name: str
+    robot: str
+    rate_hz: float
+    qpos: np.ndarray
+    joint_error_rad: np.ndarray
+    fell: bool
+
+
+@dataclass(frozen=True)
 class ViewClip:
     clip: str
     human: HumanMotion
     robots: dict[str, RobotTrack]
+    rollouts: dict[str, RolloutTrack] = field(default_factory=dict)
 
     @property
     def fps(self) -> float:
@@ -94,12 +118,16 @@ def _latent_cosines(align: StageEntry, label: StageEntry, encoder: StageEntry, c
     return result
 
 
-def load_view_clip(pipeline, clip: str | None = None, robots: tuple[str, ...] = ()) -> ViewClip:
+def load_view_clip(
+    pipeline, clip: str | None = None, robots: tuple[str, ...] = (), rollout_feed: str | None = None
+) -> ViewClip:
     """One clip (default: the first ingested) and ``robots`` (default: all retargeted) from the store.
 
     ``pipeline`` is a :class:`crossbfm.pipeline.Pipeline`; the entries of its current
     configuration are read. ingest and retarget must be built; align, label and encoder add
-    their panels when built.
+    their panels when built. ``rollout_feed`` (``oracle``, ``encoder``, ``random_held`` or
+    ``random_shuffled``) adds every evaluated tracker of the chosen robots: the latent-conditioned
+    ones fed that latent, the joint-conditioned ones (the evaluate stage must be built).
     """
     from crossbfm.datasets.human_mcap import read_human_motion
     from crossbfm.stages.ingest import MOTION_FILE
@@ -128,7 +156,45 @@ def load_view_clip(pipeline, clip: str | None = None, robots: tuple[str, ...] = 
             raise InputError(f"clip {clip!r} robot {robot!r}: {len(qpos)} frames but the human clip has {human.num_frames}")
         slots, present = _slots(align, clip, robot) if align is not None else (None, None)
         tracks[robot] = RobotTrack(robot, qpos, slots, present, cosines.get(robot))
-    return ViewClip(clip, human, tracks)
+    rollouts = {} if rollout_feed is None else load_rollouts(pipeline, clip, chosen, rollout_feed)
+    return ViewClip(clip, human, tracks, rollouts)
+
+
+def load_rollouts(pipeline, clip: str, robots: list[str], feed: str) -> dict[str, RolloutTrack]:
+    """``{name: RolloutTrack}`` of every evaluate tracking unit of ``robots`` on ``clip``."""
+    from crossbfm.stages.evaluate import FEEDS, ROLLOUT_FILE, TRACKING
+
+    if feed not in FEEDS:
+        raise ConfigError(f"rollout feed {feed!r}: choose from {list(FEEDS)}")
+    evaluate = _optional(pipeline, "evaluate")
+    if evaluate is None:
+        raise ConfigError("rollouts need the evaluate stage built: run `pipeline run --until evaluate` first")
+    units = [u for u in evaluate.unit_names if u.endswith(f"__{TRACKING}") and u.split("__")[0] in robots]
+    if not units:
+        raise ConfigError(f"the evaluate stage has no tracking rollouts of robots {robots}; units: {evaluate.unit_names}")
+    rollouts = {}
+    for unit in units:
+        robot, conditioning, seed, _ = unit.split("__")
+        unit_feed = feed if conditioning == "latent" else "reference"
+        directory = evaluate.unit_dir(unit)
+        with np.load(directory / "reference.npz") as reference, np.load(directory / ROLLOUT_FILE) as executed:
+            clips = [str(c) for c in reference["clip_names"]]
+            if clip not in clips:
+                raise InputError(f"{directory}: clip {clip!r} was not evaluated for robot {robot!r} (skipped?); evaluated: {clips}")
+            c = clips.index(clip)
+            starts = np.append(reference["clip_start"], len(reference["joint_pos"]))
+            rows = slice(int(starts[c]), int(starts[c + 1]))
+            qpos = executed[f"qpos_{unit_feed}"][rows].astype(np.float64)
+            finite = np.isfinite(qpos).all(axis=1)  # NaN from the fall on (and on the last frame: never scored)
+            reached = len(qpos) if finite.all() else int(np.argmin(finite))
+            joint_ref = reference["joint_pos"][rows][:reached]
+            rate_hz = float(reference["rate_hz"][0])
+        qpos = qpos[:reached]
+        name = unit_name(robot, conditioning, seed, unit_feed)
+        rollouts[name] = RolloutTrack(
+            name, robot, rate_hz, qpos, np.abs(qpos[:, 7:] - joint_ref).mean(axis=1), fell=reached < rows.stop - rows.start - 1
+        )
+    return rollouts
 
 
 def _optional(pipeline, stage: str) -> StageEntry | None:
@@ -138,4 +204,4 @@ def _optional(pipeline, stage: str) -> StageEntry | None:
     return pipeline.entry(stage)
 
 
-__all__ = ["RobotTrack", "ViewClip", "load_view_clip", "read_robot_qpos", "robots_of"]
+__all__ = ["RobotTrack", "RolloutTrack", "ViewClip", "load_rollouts", "load_view_clip", "read_robot_qpos", "robots_of"]

@@ -9,9 +9,13 @@ Entity layout (``E`` = ``human`` or a robot name)::
     /quality/<metric>/<robot>         retarget quality per frame
     /latent_cosine/<robot>            cos(z_hat, z*) per frame (with the encoder stage)
     /slots/<slot>/<robot>             canonical joint-slot angles per frame (with align)
+    /world/<rollout>/<body>           a tracker's closed-loop rollout (its own 3D view), per control step
+    /rollout_joint_error/<rollout>    its joint MAE to the reference [rad] per control step
 
 Every per-frame column is sent with :func:`rerun.send_columns` on the ``frame`` (sequence) and
 ``time`` (duration) timelines, so a 5,000-frame clip costs one call per entity, not per frame.
+Rollouts are at the control rate (50 Hz): step ``k`` is at ``time = k / rate`` and on the clip frame
+``floor(k * fps / rate)``, so it plays in step with its reference on either timeline.
 """
 
 from __future__ import annotations
@@ -86,19 +90,12 @@ def _per_frame_quality(robot_model, qpos: np.ndarray, body_pos_w: np.ndarray, bo
     return {"lowest_point_m": lowest, "joint_limit_overshoot_rad": np.maximum(overshoot, 0.0)}
 
 
-def log_robot(rec, view: ViewClip, robot_model, indexes) -> None:
-    """Geometry once, then every body's transform per frame, then the robot's time series.
-
-    ``robot_model`` is the robot's :class:`~crossbfm.robots.RobotModel` (:func:`compile_robot`).
-    """
+def _log_bodies(rec, root: str, model, qpos: np.ndarray, indexes, where: str):
+    """Visual geometry once under ``root``, then every body's transform per row of ``qpos``; the poses."""
     import rerun as rr
 
-    robot = robot_model.name
-    track = view.robots[robot]
-    model = robot_model.model
-    poses = body_poses_w(model, track.qpos, where=f"clip {view.clip!r} robot {robot!r}")
+    poses = body_poses_w(model, qpos, where=where)
     body_entities = {b + 1: name for b, name in enumerate(poses.body_names)}
-    root = f"/world/{robot}"
     for body in log_geometry(rec, root, model, body_entities):
         rec.send_columns(
             f"{root}/{body_entities[body]}", indexes=indexes,
@@ -106,6 +103,18 @@ def log_robot(rec, view: ViewClip, robot_model, indexes) -> None:
                 translation=poses.body_pos_w[:, body - 1], quaternion=wxyz_to_xyzw(poses.body_quat_w[:, body - 1])
             ),
         )
+    return poses
+
+
+def log_robot(rec, view: ViewClip, robot_model, indexes) -> None:
+    """Geometry once, then every body's transform per frame, then the robot's time series.
+
+    ``robot_model`` is the robot's :class:`~crossbfm.robots.RobotModel` (:func:`compile_robot`).
+    """
+    robot = robot_model.name
+    track = view.robots[robot]
+    where = f"clip {view.clip!r} robot {robot!r}"
+    poses = _log_bodies(rec, f"/world/{robot}", robot_model.model, track.qpos, indexes, where)
     for metric, values in _per_frame_quality(robot_model, track.qpos, poses.body_pos_w, poses.body_quat_w).items():
         _send_scalars(rec, f"/quality/{metric}/{robot}", indexes, values)
     if track.latent_cosine is not None:
@@ -115,13 +124,34 @@ def log_robot(rec, view: ViewClip, robot_model, indexes) -> None:
             _send_scalars(rec, f"/slots/{JOINT_SLOTS[s]}/{robot}", indexes, track.slot_pos_rad[:, s])
 
 
+def log_rollout(rec, view: ViewClip, name: str, robot_model) -> None:
+    """A tracker's rollout ``view.rollouts[name]`` as its own embodiment, with its joint error."""
+    import rerun as rr
+
+    rollout = view.rollouts[name]
+    if not len(rollout.qpos):
+        return  # fell on its first step: nothing to show
+    steps = np.arange(len(rollout.qpos))
+    indexes = [
+        rr.TimeColumn(FRAME_TIMELINE, sequence=(steps * view.fps // rollout.rate_hz).astype(np.int64)),
+        rr.TimeColumn(TIME_TIMELINE, duration=steps / rollout.rate_hz),
+    ]
+    where = f"clip {view.clip!r} rollout {name!r}"
+    _log_bodies(rec, f"/world/{name}", robot_model.model, rollout.qpos, indexes, where)
+    _send_scalars(rec, f"/rollout_joint_error/{name}", indexes, rollout.joint_error_rad)
+
+
 def blueprint(view: ViewClip):
-    """One 3D view per embodiment in a grid above tabs of time-series panels."""
+    """One 3D view per embodiment (each rollout beside its robot's reference) above time-series tabs."""
     import rerun.blueprint as rrb
 
-    embodiments = ["human", *view.robots]
+    embodiments = ["human"]
+    for robot in view.robots:
+        embodiments += [robot, *(n for n, r in view.rollouts.items() if r.robot == robot)]
     spatial = [rrb.Spatial3DView(origin=f"/world/{e}", name=e, line_grid=True) for e in embodiments]
     panels = [rrb.TimeSeriesView(origin=f"/quality/{m}", name=m) for m in QUALITY_METRICS]
+    if view.rollouts:
+        panels.insert(0, rrb.TimeSeriesView(origin="/rollout_joint_error", name="rollout joint MAE to its reference [rad]"))
     if any(t.latent_cosine is not None for t in view.robots.values()):
         panels.insert(0, rrb.TimeSeriesView(origin="/latent_cosine", name="latent cosine (z_hat vs z*)"))
     if any(t.slot_pos_rad is not None for t in view.robots.values()):
@@ -144,9 +174,13 @@ def log_view(rec, view: ViewClip, robot_models: dict | None = None) -> None:
 
     from crossbfm.robots import compile_robot
 
-    for embodiment in ("human", *view.robots):
+    for embodiment in ("human", *view.robots, *view.rollouts):
         rec.log(f"/world/{embodiment}", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     indexes = _indexes(view)
     log_human(rec, view, indexes)
+    models = dict(robot_models or {})
     for robot in view.robots:
-        log_robot(rec, view, (robot_models or {}).get(robot) or compile_robot(robot), indexes)
+        models[robot] = models.get(robot) or compile_robot(robot)
+        log_robot(rec, view, models[robot], indexes)
+    for name, rollout in view.rollouts.items():
+        log_rollout(rec, view, name, models.get(rollout.robot) or compile_robot(rollout.robot))
