@@ -32,8 +32,9 @@ EVALUATE = {
     "evaluate.hold_steps": 40,
     "evaluate.goal_sequences": 1,
     "evaluate.goals_per_sequence": 2,
-    "evaluate.goal_steps": 60,
-    "evaluate.goal_transition_steps": 10,
+    "evaluate.goal_steps": 12,  # smoke trackers fall within a second: short goals get scored before that
+    "evaluate.goal_transition_steps": 4,
+    "evaluate.goal_window_steps": 5,
 }
 
 
@@ -156,12 +157,8 @@ def test_goal_reaching_scores_each_goal_from_standing(evaluated):
     for robot_name in ("g1", "t1"):
         unit = evaluated.entry("evaluate").unit_dir(f"{robot_name}__latent__seed0__goal")
         goal = json.loads((unit / "metrics.json").read_text())["goal"]
-        assert (goal["num_goals"], goal["goal_steps"], goal["transition_steps"], goal["window_steps"]) == (
-            2,
-            60,
-            10,
-            50,
-        )
+        schedule = (goal["num_goals"], goal["goal_steps"], goal["transition_steps"], goal["window_steps"])
+        assert schedule == (2, 12, 4, 5)
         assert set(goal["feeds"]) == {"encoder", "random"}
         goals = goal["feeds"]["encoder"]["goals"]
         assert [g["goal"] for g in goals] == [0, 1]
@@ -175,11 +172,16 @@ def test_goal_reaching_scores_each_goal_from_standing(evaluated):
             poses.append(motion.joint_pos_rad[g["frame"]])
         assert goal["standing_joint_mae_rad"] == pytest.approx(np.abs(np.array(poses) - standing).mean(), rel=1e-9)
         for feed in goal["feeds"].values():
-            assert 0 <= feed["fall_rate"] <= 1 and feed["scored_goals"] <= 2
+            assert 0 <= feed["fall_rate"] <= 1 and feed["falls"] == round(feed["fall_rate"])
             scored = [g["joint_mae_rad"] for g in feed["goals"] if g["joint_mae_rad"] == g["joint_mae_rad"]]
             assert len(scored) == feed["scored_goals"] and all(0 < e < 3 for e in scored)
+            assert feed["joint_mae_rad"] == (pytest.approx(np.mean(scored)) if scored else None)
             peaks = [t["peak_joint_acc_rad_s2"] for t in feed["transitions"]]
-            assert len(peaks) == 1 and all(p != p or p >= 0 for p in peaks)  # NaN: fell before the switch ended
+            assert len(peaks) == 1 and all(p != p or p > 0 for p in peaks)  # NaN: fell before the switch ended
+            if feed["falls"] == 0:  # a robot still up at the end was scored on every goal
+                assert feed["scored_goals"] == 2 and peaks[0] == peaks[0]
+        # from standing, even a smoke tracker stands through the first goal's 12 steps (0.24 s)
+        assert goal["feeds"]["encoder"]["scored_goals"] >= 1
 
 
 def test_view_shows_each_rollout_beside_its_reference(evaluated, tmp_path):
@@ -217,19 +219,22 @@ def test_view_shows_each_rollout_beside_its_reference(evaluated, tmp_path):
         assert any(e.startswith(f"/world/{name}/") for e in chunks) and f"/rollout_joint_error/{name}" in chunks
     assert any(e.startswith("/world/t1/") for e in chunks) and not any(e.startswith("/world/g1") for e in chunks)
     # the rollout's bodies are MuJoCo FK of the qpos the evaluate stage recorded, on the clip's timeline
+    batches = chunks["/world/t1__latent__seed0__encoder/Trunk"]
+    times = np.concatenate([b.column("time").cast("int64").to_numpy() for b in batches if "time" in b.schema.names])
+    frames = _column(batches, "frame").astype(np.int64)
+    translations = np.array(_column(batches, "Transform3D:translation").tolist(), dtype=np.float64).reshape(-1, 3)
+    steps = len(times)  # up to the clip's end or the fall
     unit = evaluated.entry("evaluate").unit_dir("t1__latent__seed0__tracking")
     with np.load(unit / "reference.npz") as reference, np.load(unit / "rollout.npz") as executed:
         row = int(reference["clip_start"][list(reference["clip_names"]).index(clip)])
-        qpos = executed["qpos_encoder"][row : row + 40].astype(np.float64)
-        joint_ref = reference["joint_pos"][row : row + 40]
+        qpos = executed["qpos_encoder"][row : row + steps].astype(np.float64)
+        joint_ref = reference["joint_pos"][row : row + steps]
+    assert steps > 0 and np.isfinite(qpos).all()
     robot = compile_robot("t1")
     data = mujoco.MjData(robot.model)
-    batches = chunks["/world/t1__latent__seed0__encoder/Trunk"]
-    times = _column(batches, "time").astype(np.int64)  # duration [ns]
-    frames = _column(batches, "frame").astype(np.int64)
-    translations = np.array(_column(batches, "Transform3D:translation").tolist(), dtype=np.float64).reshape(-1, 3)
-    for step in (0, 17, len(times) - 1 if len(times) < 40 else 39):
-        index = int(np.flatnonzero(times == round(step * 1e9 / 50))[0])
+    for step in sorted({0, steps // 2, steps - 1}):
+        index = int(np.argmin(np.abs(times - step * 20_000_000)))  # step k at k / 50 s [ns]
+        assert abs(times[index] - step * 20_000_000) < 1000
         assert frames[index] == step * 30 // 50
         data.qpos[:] = qpos[step]
         mujoco.mj_kinematics(robot.model, data)
@@ -237,5 +242,4 @@ def test_view_shows_each_rollout_beside_its_reference(evaluated, tmp_path):
     errors = np.array(
         _column(chunks["/rollout_joint_error/t1__latent__seed0__encoder"], "Scalars:scalars").tolist()
     ).reshape(-1)
-    count = min(len(errors), 40)
-    np.testing.assert_allclose(errors[:count], np.abs(qpos[:count, 7:] - joint_ref[:count]).mean(axis=1), atol=1e-6)
+    np.testing.assert_allclose(errors, np.abs(qpos[:, 7:] - joint_ref).mean(axis=1), atol=1e-6)

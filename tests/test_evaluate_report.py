@@ -52,6 +52,7 @@ def _rows() -> dict:
                 "sequences": 2,
                 "goal_steps": 150,
                 "transition_steps": 25,
+                "window_steps": 50,
                 "standing_joint_mae_rad": 0.35,
                 "feeds": {"encoder": goal_feed, "random": {**goal_feed, "joint_mae_rad": 0.4}},
             },
@@ -75,7 +76,7 @@ def test_report_writes_the_goal_table_with_its_schedule_and_budget(tmp_path):
     summary = write_report(_rows(), tmp_path)
     report = (tmp_path / "report.md").read_text()
     section = report[report.index("## Goal reaching") :]
-    assert "4 goals in 2 sequences, 150 steps each, 25-step transitions" in section
+    assert "4 goals in 2 sequences, 150 steps each, 25-step transitions, MAE over the last 50 steps" in section
     assert "8 envs x 2 iterations = 384 env steps, cpu (smoke budget" in section
     assert "| g1 | 0.2000 | 0.4000 | 0.3500 | 0.2500 | 0.2500 | 3 | 80.0000 | 40.0000 | 80.0000 |" in section
     assert "## Generalisation" in report and "not built" not in report

@@ -90,7 +90,7 @@ def goal_rows(rows: Mapping[str, Mapping]) -> list[dict]:
             "seed": seed,
             "budget": _budget(m["budget"]),
             "schedule": f"{goal['num_goals']} goals in {goal['sequences']} sequences, {goal['goal_steps']} steps each, "
-            f"{goal['transition_steps']}-step transitions",
+            f"{goal['transition_steps']}-step transitions, MAE over the last {goal['window_steps']} steps",
             "standing_joint_mae_rad": goal["standing_joint_mae_rad"],
         }
         for feed, figures in goal["feeds"].items():
@@ -214,7 +214,7 @@ def write_report(rows: Mapping[str, Mapping], out_dir: Path) -> dict:
         csv_rows += [{"table": "generalisation", **r} for r in generalisation]
     goals = goal_rows(rows)
     if goals:
-        lines += ["## Goal reaching (joint MAE to the goal over the last second before each switch)", ""]
+        lines += ["## Goal reaching (joint MAE to the goal just before each switch; 50 steps = 1 s)", ""]
         lines += ["From standing; " + "; ".join(sorted({r["schedule"] for r in goals})) + ".", ""]
         lines += ["Trackers: " + "; ".join(sorted({r["budget"] for r in goals})) + ".", ""]
         lines += _table(goals, GOAL_COLUMNS) + [""]

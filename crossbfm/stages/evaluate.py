@@ -15,7 +15,7 @@ Units:
   on that window. Each of ``goal_sequences`` envs starts standing and is prompted with its
   ``goals_per_sequence`` goals, ``goal_steps`` each, switching by slerp on the radius-16 sphere over
   ``goal_transition_steps``; as many envs again hold random latents on the same schedule (baseline).
-  Metrics: joint MAE to the goal over the last second before each switch, falls, peak joint
+  Metrics: joint MAE to the goal over the last second (``goal_window_steps``) before each switch, falls, peak joint
   acceleration during the transitions; beside them the standing pose's own MAE to the goals.
 * ``<robot>__latent__seed<k>__reward``: the 41-task reward suite (:mod:`crossbfm.evaluate.reward_suite`);
   each task's target-side prompt (the robot's encoder over its cached train corpus) and source-side
@@ -51,7 +51,7 @@ GOAL = "goal"
 MODES = (TRACKING, GOAL, REWARD, PROBE)
 POLICY_MODES = (TRACKING, GOAL, REWARD)
 """Modes that roll a tracker out; goal and reward prompting need the latent-conditioned one."""
-GOAL_PARAMS = ("goal_sequences", "goals_per_sequence", "goal_steps", "goal_transition_steps")
+GOAL_PARAMS = ("goal_sequences", "goals_per_sequence", "goal_steps", "goal_transition_steps", "goal_window_steps")
 ROLLOUT_FILE = "rollout.npz"
 """A tracking unit's executed ``qpos`` per feed on its ``reference.npz`` rows (the viewer reads it)."""
 FEEDS = ("oracle", "encoder", "random_held", "random_shuffled")
@@ -75,6 +75,8 @@ class EvaluateParams(Params):
     """Control steps each goal is prompted (3 s at 50 Hz), its transition included."""
     goal_transition_steps: int = 25
     """Control steps of the on-sphere interpolation into the next goal (0.5 s)."""
+    goal_window_steps: int = 50
+    """Last control steps of each goal scored against the goal pose (the last second)."""
     threads: int = 1
 
 
@@ -343,14 +345,11 @@ def _reward(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> 
 
 def _goal_schedule(p: EvaluateParams):
     from crossbfm.evaluate.goal import GoalSchedule
-    from crossbfm.tracker.task import CONTROL_RATE_HZ
 
     try:
-        return GoalSchedule(p.goal_steps, p.goal_transition_steps, window_steps=round(CONTROL_RATE_HZ))  # 1 s
+        return GoalSchedule(p.goal_steps, p.goal_transition_steps, p.goal_window_steps)
     except ConfigError as error:
-        raise ConfigError(
-            f"evaluate.goal_steps / evaluate.goal_transition_steps: {error} (the scored window is 1 s)"
-        ) from None
+        raise ConfigError(f"evaluate.goal_steps / goal_transition_steps / goal_window_steps: {error}") from None
 
 
 def _goal(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> dict:
@@ -383,10 +382,9 @@ def _goal(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> di
     clips = _split(ctx)["validation"]
     retarget = ctx.input("retarget")
     motions = [read_robot_motion(retarget.unit_dir(unit_name(c, robot_name)) / MOTION_FILE) for c in clips]
-    encoder = unified_encoder(ctx)
+    model, window = unified_encoder(ctx)
     sequences, per_sequence = p.goal_sequences, p.goals_per_sequence
-    drawn = draw_goals([m.num_frames for m in motions], encoder[1] - 1, sequences * per_sequence, p.seed)
-    model, window = encoder
+    drawn = draw_goals([m.num_frames for m in motions], window - 1, sequences * per_sequence, p.seed)
     canonical = {
         c: read_canonical(ctx.input("align").unit_dir(unit_name(clips[c], robot_name)) / CANONICAL_FILE)
         for c in sorted({c for c, _ in drawn})
@@ -418,10 +416,10 @@ def _goal(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> di
         rollout.close()
     standing = robot.standing_qpos[robot.joint_qpos_adr]
     result: dict = {"feeds": {}}
-    for f, feed in enumerate(feeds):
+    for index, feed in enumerate(feeds):
         goals, transitions = [], []
         for s in range(sequences):
-            env = f * sequences + s
+            env = index * sequences + s
             errors = goal_errors(held.joint_pos[env], goal_joints[s], schedule, int(held.fell_at[env]))
             peaks = peak_joint_accelerations(
                 held.joint_vel[env], schedule, per_sequence, 1.0 / CONTROL_RATE_HZ, int(held.fell_at[env])
@@ -436,7 +434,7 @@ def _goal(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> di
             ]
         maes = np.array([g["joint_mae_rad"] for g in goals])
         peaks = np.array([t["peak_joint_acc_rad_s2"] for t in transitions])
-        fell = held.fell_at[f * sequences : (f + 1) * sequences] < steps
+        fell = held.fell_at[index * sequences : (index + 1) * sequences] < steps
         result["feeds"][feed] = {
             "joint_mae_rad": float(np.nanmean(maes)) if np.isfinite(maes).any() else None,
             "scored_goals": int(np.isfinite(maes).sum()),
