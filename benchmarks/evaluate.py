@@ -187,7 +187,7 @@ def _print_table(f: dict) -> None:
         )
     p = f["prompts"]
     table.add_row(
-        f"{p['tasks']} target-side prompts [s] ({p['prompted']} prompted)",
+        f"{p['tasks']} target-side prompts, seconds ({p['prompted']} prompted)",
         f"{p['once_s']:.2f} (encode once: {p['encode_s']:.2f})",
         "re-encode per task",
         f"{p['per_task_s']:.2f}",

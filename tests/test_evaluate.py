@@ -226,16 +226,17 @@ def test_view_shows_each_rollout_beside_its_reference(evaluated, tmp_path):
     steps = len(times)  # up to the clip's end or the fall
     unit = evaluated.entry("evaluate").unit_dir("t1__latent__seed0__tracking")
     with np.load(unit / "reference.npz") as reference, np.load(unit / "rollout.npz") as executed:
-        row = int(reference["clip_start"][list(reference["clip_names"]).index(clip)])
+        row = 1 + int(reference["clip_start"][list(reference["clip_names"]).index(clip)])  # frame 1: the first scored
         qpos = executed["qpos_encoder"][row : row + steps].astype(np.float64)
         joint_ref = reference["joint_pos"][row : row + steps]
     assert steps > 0 and np.isfinite(qpos).all()
     robot = compile_robot("t1")
     data = mujoco.MjData(robot.model)
     for step in sorted({0, steps // 2, steps - 1}):
-        index = int(np.argmin(np.abs(times - step * 20_000_000)))  # step k at k / 50 s [ns]
-        assert abs(times[index] - step * 20_000_000) < 1000
-        assert frames[index] == step * 30 // 50
+        frame = step + 1  # scored against reference frame step + 1, at (step + 1) / 50 s
+        index = int(np.argmin(np.abs(times - frame * 20_000_000)))
+        assert abs(times[index] - frame * 20_000_000) < 1000
+        assert frames[index] == frame * 30 // 50
         data.qpos[:] = qpos[step]
         mujoco.mj_kinematics(robot.model, data)
         np.testing.assert_allclose(translations[index], data.xpos[robot.model.body("Trunk").id], atol=1e-5)

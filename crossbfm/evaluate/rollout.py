@@ -39,7 +39,8 @@ class TrackingRun:
     clips: list[ClipResult]
     qpos: np.ndarray
     """``(N, nq)`` float32 executed ``qpos`` (root at the env origin, ``wxyz``, joints) on the
-    corpus row each step was compared with; ``NaN`` on rows not reached (after a fall)."""
+    corpus row each step was compared with; ``NaN`` on rows no step was scored against (a clip's
+    frame 0, as the reset already advances the command, its last frame, and after a fall)."""
 
 
 @dataclass(frozen=True)
@@ -124,8 +125,9 @@ class TrackerRollout:
         return self.command.latent_table
 
     def run(self) -> TrackingRun:
-        """Every clip from its frame 0 to its end or its first fall: step ``k`` is scored against
-        frame ``k`` (the frame its observation carried), frames ``0 .. L - 2`` of an ``L``-frame clip."""
+        """Every clip from its start to its end or its first fall. mjlab's reset already advances
+        the command to frame 1; each step is scored against the frame its observation carried
+        (as mjlab's rewards are), so frames ``1 .. L - 2`` of an ``L``-frame clip are scored."""
         import torch
 
         env, command = self.env, self.command

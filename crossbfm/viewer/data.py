@@ -46,8 +46,10 @@ class RolloutTrack:
     Attributes:
         name: ``<robot>__<conditioning>__seed<k>__<feed>``, its entity under ``/world``.
         robot: The robot it drives (its reference is that robot's retargeted motion).
-        rate_hz: Control rate; step ``k`` is at ``k / rate_hz`` s on the clip's timeline.
-        qpos: ``(K, nq)`` executed, from step 0 to the clip's end or the fall.
+        rate_hz: Control rate of the reference it tracked.
+        first_frame: The reference frame (at ``rate_hz``) ``qpos[0]`` was scored against; row
+            ``k`` is at ``(first_frame + k) / rate_hz`` s on the clip's timeline.
+        qpos: ``(K, nq)`` executed, to the clip's end or the fall.
         joint_error_rad: ``(K,)`` mean over joints of ``|q - q_ref|`` against the reference it tracked.
         fell: Whether the rollout ended in a fall.
     """
@@ -55,6 +57,7 @@ class RolloutTrack:
     name: str
     robot: str
     rate_hz: float
+    first_frame: int
     qpos: np.ndarray
     joint_error_rad: np.ndarray
     fell: bool
@@ -185,14 +188,22 @@ def load_rollouts(pipeline, clip: str, robots: list[str], feed: str) -> dict[str
             starts = np.append(reference["clip_start"], len(reference["joint_pos"]))
             rows = slice(int(starts[c]), int(starts[c + 1]))
             qpos = executed[f"qpos_{unit_feed}"][rows].astype(np.float64)
-            finite = np.isfinite(qpos).all(axis=1)  # NaN from the fall on (and on the last frame: never scored)
-            reached = len(qpos) if finite.all() else int(np.argmin(finite))
-            joint_ref = reference["joint_pos"][rows][:reached]
+            joint_ref = reference["joint_pos"][rows]
             rate_hz = float(reference["rate_hz"][0])
-        qpos = qpos[:reached]
+        # rows without a scored step are NaN: before the first (the reset already advanced the
+        # reference), from the fall on, and the last frame
+        finite = np.isfinite(qpos).all(axis=1)
+        first = int(np.argmax(finite)) if finite.any() else len(qpos)
+        end = first + (int(np.argmin(finite[first:])) if not finite[first:].all() else len(qpos) - first)
         name = unit_name(robot, conditioning, seed, unit_feed)
         rollouts[name] = RolloutTrack(
-            name, robot, rate_hz, qpos, np.abs(qpos[:, 7:] - joint_ref).mean(axis=1), fell=reached < rows.stop - rows.start - 1
+            name,
+            robot,
+            rate_hz,
+            first,
+            qpos[first:end],
+            np.abs(qpos[first:end, 7:] - joint_ref[first:end]).mean(axis=1),
+            fell=end < len(qpos) - 1,
         )
     return rollouts
 

@@ -14,8 +14,9 @@ Entity layout (``E`` = ``human`` or a robot name)::
 
 Every per-frame column is sent with :func:`rerun.send_columns` on the ``frame`` (sequence) and
 ``time`` (duration) timelines, so a 5,000-frame clip costs one call per entity, not per frame.
-Rollouts are at the control rate (50 Hz): step ``k`` is at ``time = k / rate`` and on the clip frame
-``floor(k * fps / rate)``, so it plays in step with its reference on either timeline.
+Rollouts are at the control rate (50 Hz): the step scored against reference frame ``k`` is at
+``time = k / rate`` and on the clip frame ``floor(k * fps / rate)``, so it plays in step with its
+reference on either timeline.
 """
 
 from __future__ import annotations
@@ -131,7 +132,7 @@ def log_rollout(rec, view: ViewClip, name: str, robot_model) -> None:
     rollout = view.rollouts[name]
     if not len(rollout.qpos):
         return  # fell on its first step: nothing to show
-    steps = np.arange(len(rollout.qpos))
+    steps = rollout.first_frame + np.arange(len(rollout.qpos))  # the reference frames they were scored against
     indexes = [
         rr.TimeColumn(FRAME_TIMELINE, sequence=(steps * view.fps // rollout.rate_hz).astype(np.int64)),
         rr.TimeColumn(TIME_TIMELINE, duration=steps / rollout.rate_hz),
