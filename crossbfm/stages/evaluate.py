@@ -8,7 +8,15 @@ Units:
   encoder output ẑ on the reference (what a stream of it gives), (c) two random baselines: one
   random direction on the radius-16 sphere held per clip, and z* of shuffled frames. The
   joint-conditioned policy tracks the same clips. Metrics per split and feed: joint MAE [rad],
-  ``mpjpe_local`` [m], fall rate.
+  ``mpjpe_local`` [m], fall rate. The executed ``qpos`` of every feed goes to ``rollout.npz`` on
+  the rows of the unit's ``reference.npz`` (``pipeline view --rollout FEED`` shows it beside its reference).
+* ``<robot>__latent__seed<k>__goal``: goal reaching (:mod:`crossbfm.evaluate.goal`). Goal poses
+  drawn (seeded) from validation frames that end a full encoder window; z_goal = the robot's encoder
+  on that window. Each of ``goal_sequences`` envs starts standing and is prompted with its
+  ``goals_per_sequence`` goals, ``goal_steps`` each, switching by slerp on the radius-16 sphere over
+  ``goal_transition_steps``; as many envs again hold random latents on the same schedule (baseline).
+  Metrics: joint MAE to the goal over the last second (``goal_window_steps``) before each switch, falls, peak joint
+  acceleration during the transitions; beside them the standing pose's own MAE to the goals.
 * ``<robot>__latent__seed<k>__reward``: the 41-task reward suite (:mod:`crossbfm.evaluate.reward_suite`);
   each task's target-side prompt (the robot's encoder over its cached train corpus) and source-side
   prompt (the G1 labels over G1's states) held for 300 steps, scored on the second half
@@ -16,11 +24,13 @@ Units:
 * ``<robot>__probe``: a decoder trained on the train clips maps z to the robot's pose (slot angles,
   key bodies in the heading frame); validation errors with z*, ẑ and random z (:mod:`crossbfm.evaluate.probe`).
 
+Reward tasks a robot lacks the key bodies for (arm tips, knees) are listed as not applicable, not scored.
+
 ``finalize`` writes ``report.md`` and ``report.csv``: tracking (joint vs latent, Δ_cond = latent −
 joint, the paper's gap closed = (random − inferred) / (random − oracle)), generalisation (train vs
-validation, oracle vs inferred), reward prompting (source vs target per category, gain) and the
-probe, each table with the budget its trackers came from; ``learning_curves.png`` from the trackers.
-Goal reaching (issue 12) is not built yet.
+validation, oracle vs inferred), goal reaching, reward prompting (source vs target per category,
+gain) and the probe, each table with the budget its trackers came from; ``learning_curves.png``
+from the trackers.
 """
 
 from __future__ import annotations
@@ -37,7 +47,13 @@ from crossbfm.pipeline.stage import Params, Stage, StageContext, UnitRecord, Uni
 TRACKING = "tracking"
 PROBE = "probe"
 REWARD = "reward"
-MODES = (TRACKING, REWARD, PROBE)
+GOAL = "goal"
+MODES = (TRACKING, GOAL, REWARD, PROBE)
+POLICY_MODES = (TRACKING, GOAL, REWARD)
+"""Modes that roll a tracker out; goal and reward prompting need the latent-conditioned one."""
+GOAL_PARAMS = ("goal_sequences", "goals_per_sequence", "goal_steps", "goal_transition_steps", "goal_window_steps")
+ROLLOUT_FILE = "rollout.npz"
+"""A tracking unit's executed ``qpos`` per feed on its ``reference.npz`` rows (the viewer reads it)."""
 FEEDS = ("oracle", "encoder", "random_held", "random_shuffled")
 """What the latent-conditioned policy is fed in tracking."""
 SPLITS = ("train", "validation")
@@ -52,6 +68,15 @@ class EvaluateParams(Params):
     probe_epochs: int = 200
     hold_steps: int = 300
     """Control steps each reward prompt is held (the paper's 300 = 6 s); scored on the second half."""
+    goal_sequences: int = 4
+    """Goal reaching: envs, each reaching its own sequence of goals (as many again hold random latents)."""
+    goals_per_sequence: int = 3
+    goal_steps: int = 150
+    """Control steps each goal is prompted (3 s at 50 Hz), its transition included."""
+    goal_transition_steps: int = 25
+    """Control steps of the on-sphere interpolation into the next goal (0.5 s)."""
+    goal_window_steps: int = 50
+    """Last control steps of each goal scored against the goal pose (the last second)."""
     threads: int = 1
 
 
@@ -60,20 +85,26 @@ class EvaluateStage(Stage):
     Params = EvaluateParams
     inputs = ("ingest", "retarget", "align", "label", "encoder", "tracker")
     libraries = ("numpy", "torch", "mujoco", "mjlab", "mujoco-warp", "warp-lang", "rsl-rl-lib")
-    description = "closed-loop tracking (4 latent feeds) and reward prompting with the trackers, decoding probe, report"
-    unit_scoped_params = ("modes",)
+    description = "closed-loop tracking (4 latent feeds), goal reaching and reward prompting with the trackers, decoding probe, report"
+    unit_scoped_params = ("modes", *GOAL_PARAMS)
+    """The goal parameters reach only the goal units, through their fingerprint."""
 
     def validate(self, ctx: StageContext) -> None:
         p: EvaluateParams = ctx.params
         bad = sorted(set(p.modes) - set(MODES))
         if bad or not p.modes:
-            raise ConfigError(
-                f"evaluate.modes {list(p.modes)}: choose from {list(MODES)} (goal reaching: not built yet)"
-            )
+            raise ConfigError(f"evaluate.modes {list(p.modes)}: choose from {list(MODES)}")
         if p.hold_steps < 2 or p.probe_epochs < 1:
             raise ConfigError(
                 f"evaluate.hold_steps >= 2 and evaluate.probe_epochs >= 1 needed; got {p.hold_steps}, {p.probe_epochs}"
             )
+        if GOAL in p.modes:
+            if p.goal_sequences < 1 or p.goals_per_sequence < 1:
+                raise ConfigError(
+                    f"evaluate.goal_sequences and evaluate.goals_per_sequence must be >= 1; "
+                    f"got {p.goal_sequences}, {p.goals_per_sequence}"
+                )
+            _goal_schedule(p)
         if "unified" not in ctx.input("encoder").unit_names:
             raise InputError("evaluate needs the encoder stage's 'unified' variant (encoder.unified = true)")
 
@@ -99,9 +130,9 @@ class EvaluateStage(Stage):
             for tracker in ctx.input("tracker").unit_names:
                 if tracker.split("__")[0] != robot:
                     continue
-                modes = [m for m in (TRACKING, REWARD) if m in p.modes]
+                modes = [m for m in POLICY_MODES if m in p.modes]
                 if tracker.split("__")[1] != "latent":
-                    modes = [m for m in modes if m != REWARD]  # prompting needs the latent-conditioned policy
+                    modes = [TRACKING] if TRACKING in modes else []  # prompting needs the latent-conditioned policy
                 for mode in modes:
                     mode_reads = {**reads, "tracker": (tracker,)}
                     if mode == REWARD:  # the source side prompts from G1's states
@@ -112,6 +143,7 @@ class EvaluateStage(Stage):
                         UnitSpec(
                             f"{tracker}__{mode}",
                             reads=mode_reads,
+                            fingerprint={"goal": {k: getattr(p, k) for k in GOAL_PARAMS}} if mode == GOAL else {},
                             labels={"robot": robot, "tracker": tracker, "mode": mode},
                         )
                     )
@@ -126,6 +158,8 @@ class EvaluateStage(Stage):
             metrics = _probe(ctx, unit.labels["robot"])
         elif unit.labels["mode"] == REWARD:
             metrics = _reward(ctx, unit.labels["robot"], unit.labels["tracker"], out_dir)
+        elif unit.labels["mode"] == GOAL:
+            metrics = _goal(ctx, unit.labels["robot"], unit.labels["tracker"], out_dir)
         else:
             metrics = _tracking(ctx, unit.labels["robot"], unit.labels["tracker"], out_dir)
         metrics["skipped_clips"] = skipped_clips(ctx)
@@ -170,6 +204,7 @@ def _split(ctx: StageContext) -> dict[str, tuple[str, ...]]:
 
 def _tracking(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> dict:
     from crossbfm.evaluate.rollout import TrackerRollout, summarise
+    from crossbfm.release.motion_npz import write_npz
     from crossbfm.robots import compile_robot
     from crossbfm.stages.retarget import recorded_robot
     from crossbfm.stages.tracker import build_references, resolve_device
@@ -193,15 +228,18 @@ def _tracking(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -
         )
         oracle = rollout.latent_table.clone()
         result: dict = {"robot": robot_name, "tracker": tracker, "conditioning": rollout.conditioning, "feeds": {}}
+        executed = {}
         for feed, table in feeds.items():
             if table is not None:
                 rollout.latent_table[:] = table
-            per_clip = rollout.run()
+            run = rollout.run()
             rollout.latent_table[:] = oracle
-            result["feeds"][feed] = {split: summarise(per_clip, list(names)) for split, names in splits.items()}
-            result["feeds"][feed]["per_clip"] = [r.__dict__ for r in per_clip]
+            result["feeds"][feed] = {split: summarise(run.clips, list(names)) for split, names in splits.items()}
+            result["feeds"][feed]["per_clip"] = [r.__dict__ for r in run.clips]
+            executed[f"qpos_{feed}"] = run.qpos
     finally:
         rollout.close()
+    write_npz(out_dir / ROLLOUT_FILE, executed)
     tracker_metrics = json.loads((tracker_entry.unit_dir(tracker) / "metrics.json").read_text())
     result["budget"] = tracker_metrics["budget"]
     return result
@@ -250,6 +288,7 @@ def _reward(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> 
     from crossbfm.evaluate.features import RewardFeatures, motion_features
     from crossbfm.evaluate.prompts import reward_prompts
     from crossbfm.evaluate.reward_eval import evaluate_prompts
+    from crossbfm.evaluate.reward_suite import TASKS, applicable
     from crossbfm.evaluate.rollout import TrackerRollout
     from crossbfm.robots import compile_robot
     from crossbfm.stages.label import LABELS_FILE
@@ -265,13 +304,9 @@ def _reward(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> 
         motions = [read_robot_motion(retarget.unit_dir(unit_name(c, robot_of)) / MOTION_FILE) for c in clips]
         return RewardFeatures.concatenate([motion_features(m) for m in motions])
 
-    def arm_heights(f: RewardFeatures):
-        tips = [h for h in (f.left_arm_tip_height_m, f.right_arm_tip_height_m) if h is not None]
-        return np.concatenate(tips) if tips else None
-
     target_features, g1_features = features(robot_name), features("g1")
-    robot_arms = arm_heights(target_features)
-    bands = None if robot_arms is None else transport_bands(arm_heights(g1_features), robot_arms)
+    robot_arms = target_features.arm_tip_heights_m
+    bands = None if robot_arms is None else transport_bands(g1_features.arm_tip_heights_m, robot_arms)
     encoder = unified_encoder(ctx)
     target_latents = np.concatenate([encode_clip(ctx, encoder, c, robot_name) for c in clips])
     source_latents = np.concatenate([read_latent_labels(ctx.input("label").unit_dir(c) / LABELS_FILE) for c in clips])
@@ -279,9 +314,15 @@ def _reward(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> 
     source = reward_prompts(source_latents, g1_features, G1_ARM_BANDS)
     corpus = out_dir / "reference.npz"
     write_corpus(corpus, build_references(ctx, robot, clips[:1]))  # the start pose: the first train clip's first frame
+    not_applicable = [t.name for t in TASKS if not applicable(t, target_features)]
     tasks = [t for t in target if target[t] is not None and source.get(t) is not None]
     if not tasks:
-        return {"robot": robot_name, "tracker": tracker, "reward": {"tasks": {}, "not_prompted": sorted(target)}}
+        reward = {
+            "tasks": {},
+            "not_prompted": sorted(set(target) - set(not_applicable)),
+            "not_applicable": not_applicable,
+        }
+        return {"robot": robot_name, "tracker": tracker, "reward": reward}
     rollout = TrackerRollout(
         robot,
         ctx.input("tracker").unit_dir(tracker) / "policy.pt",
@@ -295,10 +336,126 @@ def _reward(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> 
         result = evaluate_prompts(rollout, source, target, bands, robot.key_present, steps=ctx.params.hold_steps)
     finally:
         rollout.close()
+    result["not_prompted"] = sorted(set(result["not_prompted"]) - set(not_applicable))  # no cached frame rewarded
+    result["not_applicable"] = not_applicable  # the robot lacks the key bodies the task reads: not scored
     if bands is not None:
         (out_dir / "bands.md").write_text(bands_table({robot_name: bands}) + "\n")
     budget = json.loads((ctx.input("tracker").unit_dir(tracker) / "metrics.json").read_text())["budget"]
     return {"robot": robot_name, "tracker": tracker, "reward": result, "budget": budget}
+
+
+def _goal_schedule(p: EvaluateParams):
+    from crossbfm.evaluate.goal import GoalSchedule
+
+    try:
+        return GoalSchedule(p.goal_steps, p.goal_transition_steps, p.goal_window_steps)
+    except ConfigError as error:
+        raise ConfigError(f"evaluate.goal_steps / goal_transition_steps / goal_window_steps: {error}") from None
+
+
+def _goal(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> dict:
+    """Goal reaching from standing: per env a sequence of validation goal poses, each prompted by the
+    robot's encoder on the window ending at it; as many envs again with random latents (baseline)."""
+    import numpy as np
+
+    from crossbfm.datasets.canonical import read_canonical
+    from crossbfm.datasets.robot_motion import read_robot_motion
+    from crossbfm.encoder.streaming import encode_sequence
+    from crossbfm.evaluate.goal import (
+        draw_goals,
+        goal_errors,
+        latent_schedule,
+        peak_joint_accelerations,
+        standing_reference,
+    )
+    from crossbfm.evaluate.probe import random_latents
+    from crossbfm.evaluate.rollout import TrackerRollout
+    from crossbfm.robots import compile_robot
+    from crossbfm.stages.align import CANONICAL_FILE
+    from crossbfm.stages.retarget import MOTION_FILE
+    from crossbfm.stages.tracker import resolve_device, unified_encoder
+    from crossbfm.tracker.corpus import write_corpus
+    from crossbfm.tracker.task import CONTROL_RATE_HZ
+
+    p: EvaluateParams = ctx.params
+    schedule = _goal_schedule(p)
+    robot = compile_robot(robot_name)
+    clips = _split(ctx)["validation"]
+    retarget = ctx.input("retarget")
+    motions = [read_robot_motion(retarget.unit_dir(unit_name(c, robot_name)) / MOTION_FILE) for c in clips]
+    model, window = unified_encoder(ctx)
+    sequences, per_sequence = p.goal_sequences, p.goals_per_sequence
+    drawn = draw_goals([m.num_frames for m in motions], window - 1, sequences * per_sequence, p.seed)
+    canonical = {
+        c: read_canonical(ctx.input("align").unit_dir(unit_name(clips[c], robot_name)) / CANONICAL_FILE)
+        for c in sorted({c for c, _ in drawn})
+    }
+    windows = [canonical[c][f - window + 1 : f + 1] for c, f in drawn]  # the window ending at the goal pose
+    goal_latents = np.stack([encode_sequence(model, w, context_frames=window)[-1] for w in windows])
+    goal_latents = goal_latents.reshape(sequences, per_sequence, -1)
+    goal_joints = np.stack([motions[c].joint_pos_rad[f] for c, f in drawn]).reshape(sequences, per_sequence, -1)
+    feeds = {
+        "encoder": goal_latents,
+        "random": random_latents(sequences * per_sequence, seed=p.seed).reshape(goal_latents.shape),
+    }
+    plan = np.stack([latent_schedule(goals, schedule) for feed in feeds.values() for goals in feed])
+    steps = schedule.total_steps(per_sequence)
+    corpus = out_dir / "standing.npz"
+    write_corpus(corpus, [standing_reference(robot, goal_latents[0, 0])])
+    rollout = TrackerRollout(
+        robot,
+        ctx.input("tracker").unit_dir(tracker) / "policy.pt",
+        corpus,
+        device=resolve_device(p.device),
+        num_envs=len(plan),
+        prompting=True,
+        episode_steps=steps,
+    )
+    try:
+        held = rollout.hold(plan, steps)
+    finally:
+        rollout.close()
+    standing = robot.standing_qpos[robot.joint_qpos_adr]
+    result: dict = {"feeds": {}}
+    for index, feed in enumerate(feeds):
+        goals, transitions = [], []
+        for s in range(sequences):
+            env = index * sequences + s
+            errors = goal_errors(held.joint_pos[env], goal_joints[s], schedule, int(held.fell_at[env]))
+            peaks = peak_joint_accelerations(
+                held.joint_vel[env], schedule, per_sequence, 1.0 / CONTROL_RATE_HZ, int(held.fell_at[env])
+            )
+            for k, error in enumerate(errors):
+                clip, frame = drawn[s * per_sequence + k]
+                goals.append(
+                    {"sequence": s, "goal": k, "clip": clips[clip], "frame": frame, "joint_mae_rad": float(error)}
+                )
+            transitions += [
+                {"sequence": s, "goal": k + 1, "peak_joint_acc_rad_s2": float(v)} for k, v in enumerate(peaks)
+            ]
+        maes = np.array([g["joint_mae_rad"] for g in goals])
+        peaks = np.array([t["peak_joint_acc_rad_s2"] for t in transitions])
+        fell = held.fell_at[index * sequences : (index + 1) * sequences] < steps
+        result["feeds"][feed] = {
+            "joint_mae_rad": float(np.nanmean(maes)) if np.isfinite(maes).any() else None,
+            "scored_goals": int(np.isfinite(maes).sum()),
+            "fall_rate": float(fell.mean()),
+            "falls": int(fell.sum()),
+            "peak_joint_acc_rad_s2": float(np.nanmax(peaks)) if np.isfinite(peaks).any() else None,
+            "mean_peak_joint_acc_rad_s2": float(np.nanmean(peaks)) if np.isfinite(peaks).any() else None,
+            "goals": goals,
+            "transitions": transitions,
+        }
+    result.update(
+        num_goals=sequences * per_sequence,
+        sequences=sequences,
+        goal_steps=schedule.goal_steps,
+        transition_steps=schedule.transition_steps,
+        window_steps=schedule.window_steps,
+        standing_joint_mae_rad=float(np.abs(goal_joints - standing).mean()),
+    )
+    budget = json.loads((ctx.input("tracker").unit_dir(tracker) / "metrics.json").read_text())["budget"]
+    return {"robot": robot_name, "tracker": tracker, "goal": result, "budget": budget}
 
 
 def _probe(ctx: StageContext, robot: str) -> dict:
@@ -341,10 +498,14 @@ def _probe(ctx: StageContext, robot: str) -> dict:
     return {"robot": robot, "probe": errors, "probe_epochs": p.probe_epochs}
 
 
+PER_ITEM_KEYS = ("per_clip", "goals", "transitions")
+"""Per-clip / per-goal lists: in the unit's ``metrics.json``, not in the manifest."""
+
+
 def _finite(value):
     """Metrics for the manifest (canonical JSON allows no NaN): NaN becomes None."""
     if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items() if k != "per_clip"}
+        return {k: _finite(v) for k, v in value.items() if k not in PER_ITEM_KEYS}
     if isinstance(value, list):
         return [_finite(v) for v in value]
     if isinstance(value, float) and value != value:

@@ -64,7 +64,7 @@ def track_feeds(
         results = {}
         for feed, table in feeds.items():
             rollout.latent_table[:] = torch.as_tensor(table, dtype=torch.float32, device=rollout.device)
-            per_clip = rollout.run()
+            per_clip = rollout.run().clips
             results[feed] = {"summary": summarise(per_clip), "per_clip": [r.__dict__ for r in per_clip]}
     finally:
         rollout.close()
