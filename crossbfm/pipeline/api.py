@@ -54,10 +54,22 @@ def run(
     overrides: Mapping[str, Any] | None = None,
     graph: str | StageGraph | None = None,
     reporter: Reporter | None = None,
+    executor: str | None = None,
+    ray_address: str | None = None,
 ) -> RunReport:
     """Bring the stages up to ``until`` (default: the last implemented stage) up to date."""
     pipeline = open_pipeline(workspace, config, overrides, graph)
-    return pipeline.run(until=until, from_=from_, only=only, force=force, jobs=jobs, wait=wait, reporter=reporter)
+    return pipeline.run(
+        until=until,
+        from_=from_,
+        only=only,
+        force=force,
+        jobs=jobs,
+        wait=wait,
+        reporter=reporter,
+        executor=executor,
+        ray_address=ray_address,
+    )
 
 
 def status(workspace: Path | str = DEFAULT_WORKSPACE, config=None, overrides=None, graph=None) -> list[StageState]:

@@ -51,6 +51,13 @@ def run(
         int | None, typer.Option("--jobs", "-j", min=1, help="Parallel units, >= 1 (default: number of cores).")
     ] = None,
     wait: Annotated[bool, typer.Option(help="Wait for the workspace lock instead of exiting.")] = False,
+    executor: Annotated[
+        str | None,
+        typer.Option(help="Where units run: local (process pool) or ray (default: pipeline.toml's, else local)."),
+    ] = None,
+    ray_address: Annotated[
+        str | None, typer.Option(help="host:port of a running Ray cluster (default: start one on this machine).")
+    ] = None,
     workspace: Workspace = DEFAULT_WORKSPACE,
     config: ConfigFile = None,
     set_: Sets = None,
@@ -69,6 +76,8 @@ def run(
         jobs=jobs,
         wait=wait,
         reporter=RichReporter(quiet),
+        executor=executor,
+        ray_address=ray_address,
     )
     console = _console(quiet)
     for name, info in report.stages.items():

@@ -11,6 +11,12 @@ stage names, keys are parameter names::
     [retarget]
     robots = ["g1", "t1"]
 
+Where units run is set by top-level keys before the tables (``--executor`` / ``--ray-address``
+override them); it never enters a key, so switching executors reuses everything built::
+
+    executor = "ray"                 # "local" (default): a process pool on this machine
+    ray_address = "10.0.0.1:6379"    # a running Ray cluster; unset: start one on this machine
+
 Unknown stages or parameters and values of the wrong type are :class:`ConfigError` with a
 did-you-mean suggestion. Resolving never mutates anything: it returns new frozen objects.
 """
@@ -24,14 +30,46 @@ import tomllib
 import types
 import typing
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from crossbfm.errors import ConfigError
 from crossbfm.pipeline.registry import StageGraph
 from crossbfm.pipeline.stage import Params
 
 CONFIG_FILE_NAME = "pipeline.toml"
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunSettings:
+    """Where a run's units execute (top-level keys of ``pipeline.toml``); never part of a key."""
+
+    executor: Literal["local", "ray"] = "local"
+    ray_address: str | None = None
+    """``host:port`` of a running Ray cluster (``ray start --head``); ``None`` starts one here."""
+
+
+_RUN_KEYS = tuple(f.name for f in dataclasses.fields(RunSettings))
+
+
+def run_settings(config_file: Path | None, executor: str | None = None, ray_address: str | None = None) -> RunSettings:
+    """The file's top-level run settings, then the command line's (``None`` keeps the file's).
+    A ``ray_address`` with the local executor is refused where it is given (it would be ignored)."""
+    hints = typing.get_type_hints(RunSettings)
+    settings = RunSettings()
+    layers = []
+    if config_file is not None:
+        layers.append((str(config_file), {k: v for k, v in _read_toml(config_file).items() if k in _RUN_KEYS}))
+    layers.append(("--executor/--ray-address", {"executor": executor, "ray_address": ray_address}))
+    for where, values in layers:
+        given = {k: _coerce(v, hints[k], f"{where}: {k}") for k, v in values.items() if v is not None}
+        settings = dataclasses.replace(settings, **given)
+        if "ray_address" in given and settings.executor != "ray":
+            raise ConfigError(
+                f'{where}: ray_address is set but the executor is {settings.executor!r}; use executor "ray"'
+            )
+    return settings
 
 
 def _suggest(name: str, choices: list[str]) -> str:
@@ -119,6 +157,17 @@ def build_params(params_type: type[Params], values: Mapping[str, Any], stage: st
 
 
 def load_config_file(path: Path) -> dict[str, dict[str, Any]]:
+    """The ``[stage]`` tables of a configuration file (its top-level run settings left out)."""
+    data = _read_toml(path)
+    for stage, table in data.items():
+        if not isinstance(table, dict) and stage not in _RUN_KEYS:
+            raise ConfigError(
+                f"{path}: top-level key {stage!r} must be a [stage] table (top-level settings: {', '.join(_RUN_KEYS)})"
+            )
+    return {stage: table for stage, table in data.items() if isinstance(table, dict)}
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -131,9 +180,6 @@ def load_config_file(path: Path) -> dict[str, dict[str, Any]]:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    for stage, table in data.items():
-        if not isinstance(table, dict):
-            raise ConfigError(f"{path}: top-level key {stage!r} must be a [stage] table")
     return data
 
 

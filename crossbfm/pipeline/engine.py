@@ -21,8 +21,8 @@ from pathlib import Path
 from typing import Any
 
 from crossbfm.errors import ConfigError, StageFailedError, StageNotImplementedError
-from crossbfm.pipeline.config import CONFIG_FILE_NAME, resolve_params
-from crossbfm.pipeline.executor import UnitTask, make_executor, stage_path
+from crossbfm.pipeline.config import CONFIG_FILE_NAME, resolve_params, run_settings
+from crossbfm.pipeline.executor import UnitTask, open_executor, stage_path
 from crossbfm.pipeline.fingerprint import AstCache, code_fingerprint, code_modules, content_key, library_versions
 from crossbfm.pipeline.records import DamagedRecordError
 from crossbfm.pipeline.registry import StageGraph, default_graph
@@ -224,8 +224,11 @@ class Pipeline:
         jobs: int | None = None,
         wait: bool = False,
         reporter: Reporter | None = None,
+        executor: str | None = None,
+        ray_address: str | None = None,
     ) -> RunReport:
-        """Bring stages up to date (see the CLI's ``run`` for the meaning of the options)."""
+        """Bring stages up to date (see the CLI's ``run`` for the meaning of the options).
+        ``executor`` / ``ray_address`` override the configuration file's (see :mod:`crossbfm.pipeline.config`)."""
         reporter = reporter or SilentReporter()
         selected = self._select(until, from_, only)
         for name in force:
@@ -237,8 +240,9 @@ class Pipeline:
         if from_:
             forced.update(n for n in self.graph.downstream(from_) if n in selected)
         report = RunReport(self.workspace)
-        executor = make_executor(jobs)
-        with workspace_lock(self.workspace, command=f"run {' '.join(selected)}", wait=wait):
+        settings = run_settings(self.config_file, executor, ray_address)
+        lock = workspace_lock(self.workspace, command=f"run {' '.join(selected)}", wait=wait)
+        with lock, open_executor(jobs, settings) as units_executor:
             self.store.clear_tmp()
             for path in self.store.recover():
                 reporter.note(
@@ -248,7 +252,7 @@ class Pipeline:
             for name in selected:
                 if only and name != only:
                     continue
-                report.stages[name] = self._run_stage(name, name in forced, executor, reporter, only is not None)
+                report.stages[name] = self._run_stage(name, name in forced, units_executor, reporter, only is not None)
         return report
 
     def _refuse_unimplemented(self, names: list[str]) -> None:

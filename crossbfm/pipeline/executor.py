@@ -3,8 +3,8 @@
 An executor receives picklable :class:`UnitTask` objects and yields :class:`UnitOutcome` as units
 finish, in any order. The work itself is :func:`execute_unit`, which runs the stage's
 ``run_unit`` into a temp folder, hashes every file, and publishes the unit atomically; an executor
-only decides where that function runs. A Ray executor would submit ``execute_unit`` as a remote
-function over a shared filesystem workspace.
+only decides where that function runs: :mod:`crossbfm.pipeline.ray_executor` submits it as a Ray
+task over a workspace on a shared file system. :func:`open_executor` picks one from the run settings.
 """
 
 from __future__ import annotations
@@ -18,12 +18,14 @@ import time
 import traceback
 from collections.abc import Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Protocol
 
 from crossbfm.errors import CrossBFMError
+from crossbfm.pipeline.config import RunSettings
 from crossbfm.pipeline.stage import Stage, StageContext, UnitSpec, canonical_json
 from crossbfm.pipeline.store import UNIT_RECORD_NAME, Store, hash_outputs, host_info, utc_now
 
@@ -98,6 +100,9 @@ class Executor(Protocol):
 
     def run(self, tasks: Sequence[UnitTask]) -> Iterator[UnitOutcome]: ...
 
+    def close(self) -> None:
+        """Release what the runs held (a cluster connection); called once, after the last run."""
+
 
 class InlineExecutor:
     """Runs units one after another in this process (``--jobs 1``; easiest to debug)."""
@@ -107,6 +112,9 @@ class InlineExecutor:
     def run(self, tasks: Sequence[UnitTask]) -> Iterator[UnitOutcome]:
         for task in tasks:
             yield execute_unit(task)
+
+    def close(self) -> None:
+        pass
 
 
 def _init_worker() -> None:
@@ -162,7 +170,22 @@ class LocalProcessExecutor:
             raise
         pool.shutdown(wait=True)
 
+    def close(self) -> None:
+        pass  # each run's pool is gone when the run is
 
-def make_executor(jobs: int | None) -> Executor:
-    count = jobs if jobs is not None else (os.cpu_count() or 1)
-    return InlineExecutor() if count <= 1 else LocalProcessExecutor(count)
+
+@contextmanager
+def open_executor(jobs: int | None, settings: RunSettings | None = None) -> Iterator[Executor]:
+    """The executor the settings name (``jobs``: local workers, or the CPUs of a local Ray cluster),
+    closed on the way out (``None``: the local pool)."""
+    if settings is not None and settings.executor == "ray":
+        from crossbfm.pipeline.ray_executor import RayExecutor
+
+        executor: Executor = RayExecutor(settings.ray_address, jobs)
+    else:
+        count = jobs if jobs is not None else (os.cpu_count() or 1)
+        executor = InlineExecutor() if count <= 1 else LocalProcessExecutor(count)
+    try:
+        yield executor
+    finally:
+        executor.close()

@@ -78,6 +78,24 @@ def unit_name(*parts: str) -> str:
 
 
 @dataclass(frozen=True)
+class UnitResources:
+    """What one unit of a stage occupies while it runs, for executors that schedule by resources (Ray).
+
+    Attributes:
+        cpus: Cores the unit's work uses (its math libraries get as many threads).
+        gpus: GPUs the unit uses when the cluster has them (0: never); a cluster without GPUs
+            runs it on CPUs, as the stage's ``device = "auto"`` does on one machine.
+    """
+
+    cpus: float = 1.0
+    gpus: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.cpus <= 0 or self.gpus < 0:
+            raise ValueError(f"unit resources need cpus > 0 and gpus >= 0, got {self}")
+
+
+@dataclass(frozen=True)
 class UnitRecord:
     """A published unit as recorded in a stage manifest."""
 
@@ -163,6 +181,7 @@ class Stage:
             through their :attr:`UnitSpec.fingerprint` (a clip filter, the robot list). They stay
             in the stage key but are left out of unit keys, so adding a robot runs only that
             robot's units.
+        unit_resources: What each unit occupies (:meth:`resources` may refine it per parameters).
     """
 
     name: ClassVar[str]
@@ -172,6 +191,11 @@ class Stage:
     implemented: ClassVar[bool] = True
     description: ClassVar[str] = ""
     unit_scoped_params: ClassVar[tuple[str, ...]] = ()
+    unit_resources: ClassVar[UnitResources] = UnitResources()
+
+    def resources(self, params: Params) -> UnitResources:
+        """What each unit occupies under ``params`` (default :attr:`unit_resources`)."""
+        return self.unit_resources
 
     def validate(self, ctx: StageContext) -> None:
         """Check everything that can be checked before work starts (raise ``CrossBFMError``)."""

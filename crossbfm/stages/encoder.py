@@ -26,6 +26,7 @@ from crossbfm.pipeline.stage import (
     Stage,
     StageContext,
     UnitRecord,
+    UnitResources,
     UnitSpec,
     unit_name,
 )
@@ -89,6 +90,9 @@ class EncoderStage(Stage):
     # These only choose which variants (units) exist; what a variant trains enters its unit key
     # through the fingerprint (robots, model shape, data fraction), so adding a variant trains it alone.
     unit_scoped_params = VARIANT_PARAMS
+
+    def resources(self, params: EncoderParams) -> UnitResources:
+        return UnitResources(cpus=params.threads, gpus=0 if params.device == "cpu" else 1)
 
     def validate(self, ctx: StageContext) -> None:
         self._variants(ctx)

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Literal
 
 from crossbfm.errors import ConfigError, InputError
-from crossbfm.pipeline.stage import Params, Stage, StageContext, UnitRecord, UnitSpec, unit_name
+from crossbfm.pipeline.stage import Params, Stage, StageContext, UnitRecord, UnitResources, UnitSpec, unit_name
 
 PRESETS: dict[str, tuple[int, int]] = {"smoke": (32, 4), "paper": (4096, 30_000)}
 """``preset -> (num_envs, iterations)``."""
@@ -56,6 +56,9 @@ class TrackerStage(Stage):
     libraries = ("numpy", "torch", "mujoco", "mjlab", "mujoco-warp", "warp-lang", "rsl-rl-lib")
     description = "latent- and joint-conditioned PPO trackers per robot (mjlab, rsl-rl)"
     unit_scoped_params = ("robots", "conditioning", "seeds")
+
+    def resources(self, params: TrackerParams) -> UnitResources:
+        return UnitResources(cpus=params.threads, gpus=0 if params.device == "cpu" else 1)
 
     def validate(self, ctx: StageContext) -> None:
         from crossbfm.tracker.task import CONDITIONINGS
