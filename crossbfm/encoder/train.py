@@ -5,6 +5,11 @@ default), AdamW (lr 2e-4, weight decay 1e-4), gradient-norm clipping at 1.0, con
 rate. The run is a pure function of (corpus, configs, seed): initial weights come from
 ``torch.manual_seed(seed)`` and the window order of epoch ``e`` from ``(seed, e)``; dropout is 0.
 So a run resumed from the checkpoint written after epoch ``k`` repeats the uninterrupted run.
+
+Under ``torchrun`` the same function trains data-parallel (:mod:`crossbfm.distributed`): each of
+the ``W`` processes takes its share of a global batch of ``W x batch_windows`` windows, so ``W``
+processes follow one process with ``W`` times the batch; the checkpoint records that global batch
+and resumes under any world size that keeps it.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from typing import Any, Literal
 import torch
 from torch.nn import functional as F
 
+from crossbfm.distributed import DataParallel, data_parallel
 from crossbfm.encoder.checkpoint import load_training_state, save_training_state
 from crossbfm.encoder.dataset import ClipSpan, EncoderCorpus, MultiRobotWindowDataset, WindowBatch
 from crossbfm.encoder.metrics import evaluate_encoder, summarise
@@ -78,32 +84,32 @@ class TrainResult:
     windows_per_epoch: int
 
 
-def cosine_loss(predicted: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """``mean(1 - cos)`` over valid frames; ``(N, T, d)``, ``(N, T, d)``, ``(N, T)`` bool."""
-    cosine = F.cosine_similarity(predicted, target, dim=-1)
-    return (1.0 - cosine)[valid].mean()
-
-
 def train_epoch(
-    model: CrossEmbodimentEncoder,
+    model: torch.nn.Module,
     optimizer: torch.optim.Optimizer,
     batches: Iterable[WindowBatch],
     config: TrainConfig,
-    device: torch.device,
+    parallel: DataParallel,
+    robots: int,
 ) -> float:
-    """One pass; returns the frame-weighted mean training loss."""
+    """One pass over global batches (``robots`` rows per window), each rank on its share;
+    returns the frame-weighted mean training loss over all ranks."""
     model.train()
-    total, frames = 0.0, 0
+    sums = torch.zeros(2, dtype=torch.float64)  # summed loss, frames: this rank's
     for batch in batches:
-        batch = batch.to(device)
-        loss = cosine_loss(model(batch.features, batch.valid), batch.labels, batch.valid)
+        windows = parallel.share(batch.valid.shape[0] // robots)
+        rows = slice(windows.start * robots, windows.stop * robots)
+        batch = WindowBatch(batch.features[rows], batch.labels[rows], batch.valid[rows]).to(parallel.device)
+        cosine = F.cosine_similarity(model(batch.features, batch.valid), batch.labels, dim=-1)
+        loss_sum = (1.0 - cosine)[batch.valid].sum()
+        count = int(batch.valid.sum())
+        loss = parallel.global_mean_loss(loss_sum, count)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_norm)
         optimizer.step()
-        count = int(batch.valid.sum())
-        total += float(loss.detach()) * count
-        frames += count
+        sums += torch.tensor([float(loss_sum.detach()), count], dtype=torch.float64)
+    total, frames = parallel.all_sum(sums).tolist()
     return total / frames
 
 
@@ -132,7 +138,25 @@ def train_encoder(
         spans: training frames (default: every training clip whole; data-scaling subsets pass less).
         on_epoch_end: called with each new history record after its checkpoint is written.
     """
-    device = resolve_device(config.device)
+    with data_parallel(resolve_device(config.device)) as parallel:
+        return _train(
+            corpus, model_config, config, run_dir, parallel, train_robots, eval_robots, spans, progress, on_epoch_end
+        )
+
+
+def _train(
+    corpus: EncoderCorpus,
+    model_config: EncoderConfig,
+    config: TrainConfig,
+    run_dir: Path,
+    parallel: DataParallel,
+    train_robots: Sequence[str],
+    eval_robots: Sequence[str],
+    spans: Sequence[ClipSpan] | None,
+    progress: bool,
+    on_epoch_end: Callable[[dict[str, Any]], None] | None,
+) -> TrainResult:
+    device = parallel.device
     torch.manual_seed(config.seed)
     model = CrossEmbodimentEncoder(model_config).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
@@ -145,7 +169,8 @@ def train_encoder(
     )
     configs = {
         "model_config": model_config.to_json(),
-        "train_config": config.to_json(),
+        # the global batch: a checkpoint resumes under another world size with the same one
+        "train_config": dataclasses.replace(config, batch_windows=config.batch_windows * parallel.world_size).to_json(),
         "data": json.dumps(
             {
                 "train_robots": list(train_robots),
@@ -157,14 +182,19 @@ def train_encoder(
     first_epoch, history = 0, []
     if checkpoint.exists():
         first_epoch, history = load_training_state(checkpoint, model, optimizer, configs=configs)
-    with _epoch_progress(progress, config.epochs, first_epoch) as advance:
+    trained = parallel.wrap(model)
+    global_batch = config.batch_windows * parallel.world_size
+    with _epoch_progress(progress and parallel.is_main, config.epochs, first_epoch) as advance:
         for epoch in range(first_epoch, config.epochs):
-            loss = train_epoch(model, optimizer, dataset.batches(epoch, config.batch_windows), config, device)
+            batches = dataset.batches(epoch, global_batch)
+            loss = train_epoch(trained, optimizer, batches, config, parallel, len(train_robots))
             record: dict[str, Any] = {"epoch": epoch + 1, "train_loss": loss}
             if (epoch + 1) % config.validate_every_epochs == 0 or epoch + 1 == config.epochs:
                 record["validation"] = _validate(model, corpus, eval_robots, config)
             history.append(record)
-            save_training_state(checkpoint, model, optimizer, epoch=epoch + 1, history=history, configs=configs)
+            if parallel.is_main:
+                save_training_state(checkpoint, model, optimizer, epoch=epoch + 1, history=history, configs=configs)
+            parallel.barrier()
             advance(loss)
             if on_epoch_end is not None:
                 on_epoch_end(record)
