@@ -166,6 +166,8 @@ def main() -> None:
         default=40.0,
         help="synthetic corpus length at 1x [s] (all behaviours; stage default 630)",
     )
+    parser.add_argument("--multiples", type=int, nargs="+", default=[1, 2, 4, 8], help="corpus sizes (x the 1x)")
+    parser.add_argument("--robot-counts", type=int, nargs="+", default=[1, 2, 4], choices=[1, 2, 3, 4])
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--fb-steps", type=int, default=50, help="label stage FB pre-training steps (a fixed cost)")
     parser.add_argument("--project-frames", type=float, default=4e6)
@@ -174,7 +176,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
 
-    grid = [(m, (ROBOTS[0],)) for m in (1, 2, 4, 8)] + [(1, ROBOTS[:n]) for n in (2, 4)]
+    grid = [(m, (ROBOTS[0],)) for m in args.multiples] + [(1, ROBOTS[:n]) for n in args.robot_counts if n > 1]
     points = []
     for multiple, robots in grid:
         for executor in ("local", "ray"):  # interleaved, so drifting machine load hits both alike

@@ -19,6 +19,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -103,6 +104,7 @@ def _verify(env, workspace, graph=GRAPH) -> None:
     assert result.returncode == 0 and "all outputs match" in result.stdout, result.stdout + result.stderr
 
 
+@pytest.mark.slow  # the cluster's start-up and a driver's workers: about a minute on 2 loaded cores
 def test_worker_killed_mid_unit_is_retried_and_the_run_completes(cluster_env, tmp_path):
     proc = subprocess.Popen(
         _ray_cmd(cluster_env, tmp_path, "run", *SLOW),
@@ -135,26 +137,54 @@ def test_worker_killed_mid_unit_is_retried_and_the_run_completes(cluster_env, tm
     _verify(cluster_env, tmp_path)
 
 
+@pytest.mark.slow
 def test_two_drivers_racing_on_one_store_get_the_lock_message_and_nothing_corrupt(cluster_env, tmp_path):
+    # units long enough that the first driver still holds the lock when the second has imported
+    long_units = ["--set", "source.n_items=4", "--set", "source.sleep_s=10"]
     first = subprocess.Popen(
-        _ray_cmd(cluster_env, tmp_path, "run", *SLOW),
+        _ray_cmd(cluster_env, tmp_path, "run", *long_units),
         env=cluster_env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
     )
     try:
-        _wait_for(
-            lambda: (tmp_path / "lock").exists() and len(_published_units(tmp_path, "source")) >= 1, timeout_s=120
-        )
-        second = _run(cluster_env, tmp_path, "run", *SLOW)
+        _wait_for(lambda: f'"pid": {first.pid}' in _read(tmp_path / "lock"), timeout_s=120)  # holds the lock
+        second = _run(cluster_env, tmp_path, "run", *long_units)
         assert second.returncode == 3, second.stderr
         assert f"locked by pid {first.pid}" in second.stderr and "--wait" in second.stderr
     finally:
         _, err = first.communicate(timeout=300)
     assert first.returncode == 0, err[-3000:]
     _verify(cluster_env, tmp_path)
-    assert len(_published_units(tmp_path, "source")) == 6
+    assert len(_published_units(tmp_path, "source")) == 4
+
+
+def _read(path: Path) -> str:
+    try:
+        return path.read_text()
+    except FileNotFoundError:
+        return ""
+
+
+@pytest.mark.slow
+def test_ctrl_c_cancels_the_outstanding_tasks_and_exits_130(cluster_env, tmp_path):
+    proc = subprocess.Popen(
+        _ray_cmd(cluster_env, tmp_path, "run", *SLOW),
+        env=cluster_env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    _wait_for(lambda: len(_published_units(tmp_path, "source")) >= 1, timeout_s=120)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in err, err[-3000:]
+    done = len(_published_units(tmp_path, "source"))
+    assert done < 6
+    time.sleep(2 * 1.5)  # longer than a unit: a task left running would publish meanwhile
+    assert len(_published_units(tmp_path, "source")) == done
+    _verify(cluster_env, tmp_path)
 
 
 def test_two_attempts_finishing_the_same_unit_publish_it_once(tmp_path):

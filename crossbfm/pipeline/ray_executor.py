@@ -72,12 +72,11 @@ class RayExecutor:
             _import_ray().shutdown()
             self._joined = False
 
-    def _options(self, ray: Any, task: UnitTask) -> dict[str, Any]:
+    def _options(self, task: UnitTask, node_cpus: float, has_gpus: bool) -> dict[str, Any]:
         stage = load_stage(task.stage_path)
         wanted: UnitResources = stage.resources(task.context.params)
-        has_gpus = ray.cluster_resources().get("GPU", 0) > 0
         return {
-            "num_cpus": wanted.cpus,
+            "num_cpus": min(wanted.cpus, node_cpus),  # more than the largest node has would never be scheduled
             "num_gpus": wanted.gpus if has_gpus else 0,
             "max_retries": self.retries,
             "retry_exceptions": False,  # execute_unit never raises; an exception is a lost worker
@@ -90,7 +89,11 @@ class RayExecutor:
         ray = _import_ray()
         self._connect(ray)
         remote = ray.remote(execute_unit)
-        submitted = {remote.options(**self._options(ray, task)).remote(task): task for task in tasks}
+        nodes = [node["Resources"] for node in ray.nodes() if node["Alive"]]
+        node_cpus = max(node.get("CPU", 0.0) for node in nodes)
+        has_gpus = any(node.get("GPU", 0.0) > 0 for node in nodes)
+        options = [self._options(task, node_cpus, has_gpus) for task in tasks]
+        submitted = {remote.options(**opts).remote(task): task for task, opts in zip(tasks, options, strict=True)}
         pending = list(submitted)
         try:
             while pending:
