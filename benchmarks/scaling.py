@@ -41,6 +41,7 @@ import psutil
 ROOT = Path(__file__).resolve().parents[1]
 ROBOTS = ("g1", "t1", "h1", "op3")  # g1 first: label reads the G1 clips
 STAGES = ("ingest", "retarget", "align", "label")
+PER_ROBOT = ("retarget", "align")  # stages with a unit per clip x robot
 BEHAVIOURS = ("walk*", "run*")  # of the synthetic corpus's behaviours, these two clips families are kept
 FPS_HZ = 30.0
 
@@ -133,20 +134,14 @@ def fit(points: list[dict]) -> dict:
 
 def project(points: list[dict], frames: float, robots: int, node_cores: int, per_unit_overhead_s: float) -> dict:
     """Core-seconds of a ``frames`` x ``robots`` corpus from the measured unit seconds per frame
-    (ingest and label per frame, retarget and align per frame x robot), on 1..64 nodes."""
-    local = [p for p in points if p["executor"] == "local"]
-    per_frame = {
-        stage: float(
-            np.median(
-                [
-                    p["stage_unit_s"][stage] / (p["frames"] * (p["robots"] if stage in ("retarget", "align") else 1))
-                    for p in local
-                ]
-            )
-        )
-        for stage in STAGES
-    }
-    core_s = sum(per_frame[s] * frames * (robots if s in ("retarget", "align") else 1) for s in STAGES)
+    (ingest and label per frame, retarget and align per frame x robot; the least of all points,
+    i.e. the one least inflated by worker start-up and imports), on 1..64 nodes."""
+
+    def per(stage: str, point: dict) -> float:
+        return point["stage_unit_s"][stage] / (point["frames"] * (point["robots"] if stage in PER_ROBOT else 1))
+
+    per_frame = {stage: min(per(stage, p) for p in points) for stage in STAGES}
+    core_s = sum(per_frame[s] * frames * (robots if s in PER_ROBOT else 1) for s in STAGES)
     clips = frames / (FPS_HZ * 60.0)  # LAFAN1-like clips of about a minute
     units = clips * (2 + 2 * robots)  # ingest + label per clip, retarget + align per clip x robot
     nodes = {n: (core_s + units * per_unit_overhead_s) / (n * node_cores) for n in (1, 4, 16, 64)}
