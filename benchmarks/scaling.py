@@ -19,8 +19,14 @@ measured unit seconds per frame of each stage.
 
     python benchmarks/scaling.py [--base-duration 40] [--jobs 2] [--json FILE]
 
-The default (1x: 2 clips of 133 frames; 8x: 16 clips, 2128 frames) is what the shared 2-core
-machine runs in a few minutes; the stage default corpus is 630 s of all behaviours.
+At the default 1x (2 clips of 133 frames; 8x: 16 clips, 2128 frames) a point takes minutes on an
+idle 2-core machine; the stage default corpus is 630 s of all behaviours.
+
+Measured (issue 16) on the shared 2-core machine at load average 14-22, ``--base-duration 20
+--fb-steps 10 --multiples 1 2 --robot-counts 1`` (4 runs, 11 min): Ray 0.55x / 0.52x the local
+pool's wall time (warm workers across stages), per-process peak RSS flat for the local pool (1093
+-> 1094 MB) and rising for Ray's long-lived workers (1283 -> 1644 MB); the drifting load left the
+fit and Ray's per-unit overhead unresolved (README, Beyond one machine).
 """
 
 from __future__ import annotations
@@ -170,6 +176,8 @@ def main() -> None:
     parser.add_argument("--node-cores", type=int, default=32)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
+    if len(set(args.multiples)) < 2:
+        parser.error("--multiples needs at least two corpus sizes for the fit")
 
     grid = [(m, (ROBOTS[0],)) for m in args.multiples] + [(1, ROBOTS[:n]) for n in args.robot_counts if n > 1]
     points = []
