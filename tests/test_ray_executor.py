@@ -34,6 +34,8 @@ from crossbfm.pipeline.store import Store
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'crossbfm[ray]')")
 REPO = TESTS_DIR.parent
+# the key under which cluster_env carries the head's host:port for _ray_cmd (read by no program)
+HEAD_ADDRESS = "TEST_RAY_HEAD_ADDRESS"
 SLOW = ["--set", "source.n_items=6", "--set", "source.sleep_s=1.5"]
 
 
@@ -69,7 +71,7 @@ def cluster_env():
         else:
             raise AssertionError("ray start --head exited before the cluster started")
         threading.Thread(target=head.stdout.read, daemon=True).start()  # keep its pipe drained
-        yield {**env, "CROSSBFM_RAY_ADDRESS": address}
+        yield {**env, HEAD_ADDRESS: address}
     finally:
         os.killpg(head.pid, signal.SIGTERM)
         try:
@@ -86,7 +88,7 @@ def cluster_env():
 
 def _ray_cmd(env: dict[str, str], workspace: Path, *args: str, graph: str | None = GRAPH) -> list[str]:
     cmd = [sys.executable, "-m", "crossbfm.pipeline.cli", *args, "-w", str(workspace)]
-    cmd += ["--executor", "ray", "--ray-address", env["CROSSBFM_RAY_ADDRESS"]]
+    cmd += ["--executor", "ray", "--ray-address", env[HEAD_ADDRESS]]
     return cmd + (["--graph", graph] if graph else [])
 
 
