@@ -27,6 +27,7 @@ from test_engine import GRAPH, TESTS_DIR, _published_units, _wait_for
 from test_pipeline_default import _manifests as default_manifests
 
 from crossbfm.errors import ConfigError
+from crossbfm.pipeline import open_pipeline
 from crossbfm.pipeline.config import RunSettings, run_settings
 from crossbfm.pipeline.executor import UnitTask, execute_unit, stage_path
 from crossbfm.pipeline.stage import StageContext, UnitSpec
@@ -75,7 +76,7 @@ def cluster_env():
     finally:
         os.killpg(head.pid, signal.SIGTERM)
         try:
-            head.wait(timeout=10)
+            head.wait(timeout=5)
         except subprocess.TimeoutExpired:
             pass
         try:
@@ -219,6 +220,7 @@ def test_run_settings_come_from_the_file_and_the_command_line_wins(tmp_path):
     config.write_text('executor = "ray"\nray_address = "10.0.0.1:6379"\n\n[source]\nn_items = 2\n')
     assert run_settings(config) == RunSettings(executor="ray", ray_address="10.0.0.1:6379")
     assert run_settings(config, ray_address="127.0.0.1:7000").ray_address == "127.0.0.1:7000"
+    assert open_pipeline(tmp_path, config, graph=GRAPH).params["source"].n_items == 2  # the tables still apply
     config.write_text('executor = "dask"\n')
     with pytest.raises(ConfigError, match=r"pipeline.toml: executor: 'dask' is not one of 'local', 'ray'"):
         run_settings(config)
