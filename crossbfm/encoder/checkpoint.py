@@ -24,7 +24,8 @@ from crossbfm.encoder.model import CrossEmbodimentEncoder, EncoderConfig
 from crossbfm.errors import InputError
 
 
-def _atomic_save(tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, str], path: Path) -> None:
+def atomic_save_tensors(tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, str], path: Path) -> None:
+    """``tensors`` (moved to the CPU) and string ``metadata`` to ``path`` through a temporary file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     save_file(
@@ -35,7 +36,8 @@ def _atomic_save(tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, str
     os.replace(tmp, path)
 
 
-def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+def read_tensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """Tensors and metadata of a safetensors file; an unreadable file is an :class:`InputError` naming it."""
     try:
         with safe_open(str(path), framework="pt") as handle:
             metadata = handle.metadata() or {}
@@ -46,12 +48,12 @@ def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
 
 def save_encoder(model: CrossEmbodimentEncoder, path: Path) -> None:
     """Write the weights and configuration of ``model`` to ``path``."""
-    _atomic_save(model.state_dict(), {"config": model.config.to_json()}, path)
+    atomic_save_tensors(model.state_dict(), {"config": model.config.to_json()}, path)
 
 
 def load_encoder(path: Path, device: str | torch.device = "cpu") -> CrossEmbodimentEncoder:
     """Rebuild the encoder saved by :func:`save_encoder` (in eval mode)."""
-    tensors, metadata = _read(path)
+    tensors, metadata = read_tensors(path)
     if "config" not in metadata:
         raise InputError(f"{path}: no encoder configuration in the metadata")
     model = CrossEmbodimentEncoder(EncoderConfig.from_json(metadata["config"]))
@@ -73,7 +75,7 @@ def save_training_state(
     for index, state in optimizer.state_dict()["state"].items():
         tensors.update({f"optim.{index}.{k}": v for k, v in state.items()})
     metadata = {"epoch": str(epoch), "history": json.dumps(history, sort_keys=True), **configs}
-    _atomic_save(tensors, metadata, path)
+    atomic_save_tensors(tensors, metadata, path)
 
 
 def load_training_state(
@@ -84,7 +86,7 @@ def load_training_state(
     configs: Mapping[str, str],
 ) -> tuple[int, list[dict[str, Any]]]:
     """Restore ``model`` and ``optimizer`` in place; return (finished epochs, history)."""
-    tensors, metadata = _read(path)
+    tensors, metadata = read_tensors(path)
     for key, expected in configs.items():
         if metadata.get(key) != expected:
             raise InputError(

@@ -62,10 +62,10 @@ class TrainConfig:
         return json.dumps(kept, sort_keys=True)
 
 
-def resolve_device(choice: Literal["auto", "cpu", "cuda"]) -> torch.device:
-    """``auto``: the GPU when torch sees one, else the CPU."""
+def resolve_device(choice: Literal["auto", "cpu", "cuda"], stage: str = "encoder") -> torch.device:
+    """``auto``: the GPU when torch sees one, else the CPU (``stage`` names the parameter in errors)."""
     if choice == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("encoder device='cuda' but torch sees no GPU; use device='auto' or 'cpu'")
+        raise ConfigError(f"{stage} device='cuda' but torch sees no GPU; use device='auto' or 'cpu'")
     return torch.device("cuda" if choice != "cpu" and torch.cuda.is_available() else "cpu")
 
 
@@ -157,7 +157,7 @@ def train_encoder(
     first_epoch, history = 0, []
     if checkpoint.exists():
         first_epoch, history = load_training_state(checkpoint, model, optimizer, configs=configs)
-    with _epoch_progress(progress, config.epochs, first_epoch) as advance:
+    with epoch_progress(progress, config.epochs, first_epoch) as advance:
         for epoch in range(first_epoch, config.epochs):
             loss = train_epoch(model, optimizer, dataset.batches(epoch, config.batch_windows), config, device)
             record: dict[str, Any] = {"epoch": epoch + 1, "train_loss": loss}
@@ -182,7 +182,9 @@ def _validate(
 
 
 @contextmanager
-def _epoch_progress(enabled: bool, epochs: int, first_epoch: int) -> Iterator[Callable[[float], None]]:
+def epoch_progress(
+    enabled: bool, epochs: int, first_epoch: int, description: str = "encoder"
+) -> Iterator[Callable[[float], None]]:
     """A rich progress bar over epochs (or nothing); yields ``advance(loss)``."""
     if not enabled:
         yield lambda loss: None
@@ -190,5 +192,5 @@ def _epoch_progress(enabled: bool, epochs: int, first_epoch: int) -> Iterator[Ca
     from rich.progress import Progress
 
     with Progress(transient=True) as bar:
-        task = bar.add_task("encoder", total=epochs, completed=first_epoch)
-        yield lambda loss: bar.update(task, advance=1, description=f"encoder loss {loss:.4f}")
+        task = bar.add_task(description, total=epochs, completed=first_epoch)
+        yield lambda loss: bar.update(task, advance=1, description=f"{description} loss {loss:.4f}")

@@ -27,7 +27,7 @@ from crossbfm.pipeline.store import DEFAULT_WORKSPACE
 
 app = typer.Typer(
     add_completion=False,
-    help="CrossBFM pipeline: ingest -> retarget -> align -> label -> encoder -> tracker -> evaluate.",
+    help="CrossBFM pipeline: ingest -> retarget -> align -> label -> encoder -> flow -> tracker -> evaluate.",
     epilog="Exit codes: 0 ok, 1 stage failed, 2 bad configuration, 3 workspace locked, "
     "4 verify found corruption, 5 stage not implemented, 130 interrupted.",
 )
@@ -230,13 +230,14 @@ def config(
 
 
 def _register_feature_commands() -> None:
-    """Feature packages add their commands (view, release, sweep, report) through a register(app) hook."""
+    """Feature packages add their commands (view, release, sweep, report, generate) through a register(app) hook."""
     from crossbfm.evaluate.cli import register as register_report
+    from crossbfm.flow.cli import register as register_generate
     from crossbfm.release.cli import register as register_release
     from crossbfm.sweeps.cli import register as register_sweeps
     from crossbfm.viewer.cli import register as register_viewer
 
-    for register in (register_viewer, register_release, register_sweeps, register_report):
+    for register in (register_viewer, register_release, register_sweeps, register_report, register_generate):
         register(app)
 
 

@@ -10,6 +10,7 @@ from crossbfm.pipeline.stage import Stage
 from crossbfm.stages.align import AlignStage
 from crossbfm.stages.encoder import EncoderStage
 from crossbfm.stages.evaluate import EvaluateStage
+from crossbfm.stages.flow import FlowStage
 from crossbfm.stages.ingest import IngestStage
 from crossbfm.stages.label import LabelStage
 from crossbfm.stages.retarget import RetargetStage
@@ -21,6 +22,7 @@ DEFAULT_STAGES: tuple[type[Stage], ...] = (
     AlignStage,
     LabelStage,
     EncoderStage,
+    FlowStage,
     TrackerStage,
     EvaluateStage,
 )

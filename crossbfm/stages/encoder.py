@@ -233,7 +233,7 @@ def read_split(catalog_path: Path) -> tuple[tuple[str, ...], tuple[str, ...], fl
     return train, validation, fps.pop()
 
 
-def _unit_file(entry: StageEntry, unit: str, filename: str, what: str) -> Path:
+def upstream_file(entry: StageEntry, unit: str, filename: str, what: str) -> Path:
     """``filename`` in the folder of an upstream unit."""
     try:
         path = entry.unit_dir(unit) / filename
@@ -255,10 +255,10 @@ def load_corpus(ctx: StageContext, robots: Sequence[str]) -> tuple[EncoderCorpus
     train, validation, fps_hz = read_split(ctx.input("ingest").file("catalog.json"))
     align, label = ctx.input("align"), ctx.input("label")
     clips = train + validation
-    labels = {c: read_latent_labels(_unit_file(label, c, LABELS_FILE, f"clip {c!r} labels")) for c in clips}
+    labels = {c: read_latent_labels(upstream_file(label, c, LABELS_FILE, f"clip {c!r} labels")) for c in clips}
     features = {
         robot: {
-            c: read_canonical(_unit_file(align, unit_name(c, robot), CANONICAL_FILE, f"clip {c!r} robot {robot!r}"))
+            c: read_canonical(upstream_file(align, unit_name(c, robot), CANONICAL_FILE, f"clip {c!r} robot {robot!r}"))
             for c in clips
         }
         for robot in robots
