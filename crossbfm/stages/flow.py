@@ -7,8 +7,9 @@ unit, ``generator``, writes ``flow.safetensors``, ``curves.mcap`` and ``metrics.
 (:mod:`crossbfm.flow.run`); an interrupted unit resumes from its per-epoch checkpoint in the
 engine's scratch folder. ``pipeline generate`` samples latent streams from it.
 
-Budgets: ``preset="embedded"`` (width 128, 3 layers, 4 heads; 8 epochs x 40 steps of 16 chunks:
-a few CPU minutes) and ``preset="paper"`` (the paper's model: width 512, 6 layers, 8 heads; 100
+Budgets: ``preset="embedded"`` (width 256, 2 layers, 4 heads; 6 epochs x 40 steps of 16 chunks:
+a few CPU minutes; the width stays at the latent's 256, since a narrower trunk cannot carry the
+noised latent it must turn into a velocity) and ``preset="paper"`` (the paper's model: width 512, 6 layers, 8 heads; 100
 epochs x 1,000 steps of 256 chunks, a GPU's job with ``device="auto"``); ``width``, ``layers``,
 ``heads``, ``epochs``, ``steps_per_epoch`` and ``batch_chunks`` override either.
 """
@@ -42,7 +43,7 @@ class FlowBudget:
 
 
 PRESETS: dict[str, FlowBudget] = {
-    "embedded": FlowBudget(width=128, layers=3, heads=4, epochs=8, steps_per_epoch=40, batch_chunks=16),
+    "embedded": FlowBudget(width=256, layers=2, heads=4, epochs=6, steps_per_epoch=40, batch_chunks=16),
     "paper": FlowBudget(width=512, layers=6, heads=8, epochs=100, steps_per_epoch=1000, batch_chunks=256),
 }
 
