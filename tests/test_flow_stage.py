@@ -46,6 +46,7 @@ def test_modes_are_parsed_from_lafan_clip_names():
     assert clip_mode("clip00") is None and clip_mode("walk_subject1") is None
 
 
+@pytest.mark.slow  # trains a tiny flow model in a real workspace (6 min on a loaded 2-core machine)
 def test_stage_trains_and_writes_its_files(server, workspace):
     folder, args = workspace
     shown = server.run("show", "flow", "--json", *args)
@@ -70,6 +71,7 @@ def test_stage_trains_and_writes_its_files(server, workspace):
     assert rerun.returncode == 0 and server.run("status", *args).stdout.count("fresh") == 4
 
 
+@pytest.mark.slow  # trains a tiny flow model in a real workspace (6 min on a loaded 2-core machine)
 def test_generate_writes_a_labels_stream_the_trackers_read(server, workspace, tmp_path):
     _, args = workspace
     out = tmp_path / "walk.mcap"
@@ -93,6 +95,7 @@ def test_generate_writes_a_labels_stream_the_trackers_read(server, workspace, tm
     assert not np.array_equal(read_latent_labels(continued), z[:30])
 
 
+@pytest.mark.slow  # trains a tiny flow model in a real workspace (6 min on a loaded 2-core machine)
 def test_generate_refuses_bad_requests(server, workspace, tmp_path):
     _, args = workspace
     out = tmp_path / "x.mcap"
@@ -103,3 +106,23 @@ def test_generate_refuses_bad_requests(server, workspace, tmp_path):
     assert not out.exists()
     empty = server.run("generate", "--mode", "walk", "--out", str(tmp_path / "w.mcap"), "--workspace", str(tmp_path / "none"), "--graph", GRAPH)
     assert empty.returncode == 2 and "pipeline run --until flow" in empty.stderr
+
+
+@pytest.mark.slow  # trains a tiny flow model in a real workspace (6 min on a loaded 2-core machine)
+def test_view_shows_a_generated_stream(server, workspace, tmp_path):
+    from crossbfm.pipeline.api import open_pipeline
+    from crossbfm.pipeline.config import parse_override
+    from crossbfm.viewer import load_view_stream, show_stream
+
+    folder, args = workspace
+    out = tmp_path / "run.mcap"
+    assert server.run("generate", "--mode", "run", "--seconds", "1", "--out", str(out), *args).returncode == 0
+    overrides = {f"{stage}.{param}": value for stage, param, value in map(parse_override, TINY)}
+    view = load_view_stream(open_pipeline(folder, None, overrides, GRAPH), out)
+    assert view.name == "generated_run" and view.num_frames == 30 and list(view.mode_cosine) == ["run", "walk"]
+    z = read_latent_labels(out)
+    expected = np.einsum("td,td->t", z[1:], z[:-1]) / 256.0
+    np.testing.assert_allclose(view.frame_cosine[1:], expected, rtol=1e-5)
+    assert all(np.all(c <= 1 + 1e-9) for c in view.mode_cosine.values())
+    written = show_stream(view, tmp_path / "stream.rrd")
+    assert written == tmp_path / "stream.rrd" and written.stat().st_size > 0

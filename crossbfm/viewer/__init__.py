@@ -6,17 +6,20 @@ Public API::
     view = load_view_clip(pipeline, clip="walk1_subject1", robots=("g1", "t1"))
     show_clip(view, save=Path("walk.rrd"))   # or save=None: a viewer where a display exists
 
-``pipeline view [--clip C] [--robots R ...] [--save out.rrd]`` is the CLI (:mod:`crossbfm.viewer.cli`).
+``pipeline view [--clip C] [--robots R ...] [--save out.rrd]`` is the CLI (:mod:`crossbfm.viewer.cli`);
+``pipeline view --stream F.mcap`` shows a generated latent stream (:mod:`crossbfm.viewer.stream`).
 """
 
 from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from crossbfm.paths import console_script
 from crossbfm.viewer.data import RobotTrack, ViewClip, load_view_clip
+from crossbfm.viewer.stream import ViewStream, load_view_stream
 
 APPLICATION_ID = "crossbfm_view"
 
@@ -35,27 +38,52 @@ def show_clip(view: ViewClip, save: Path | None = None) -> Path | None:
 
     Returns the ``.rrd`` written, or ``None`` when a viewer was spawned.
     """
-    import rerun as rr
-
     from crossbfm.viewer.recording import blueprint, log_view
 
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"{view.clip}")
-    layout = blueprint(view)
+    return show_recording(view.clip, blueprint(view), lambda rec: log_view(rec, view), save, default_save_path(view))
+
+
+def show_stream(view: ViewStream, save: Path | None = None) -> Path | None:
+    """A generated latent stream's panels, like :func:`show_clip` (default file ``<stream>.rrd``)."""
+    from crossbfm.viewer.stream import blueprint, log_stream
+
+    return show_recording(view.name, blueprint(view), lambda rec: log_stream(rec, view), save, Path(f"{view.name}.rrd"))
+
+
+def show_recording(
+    recording_id: str, layout, log: Callable[[object], None], save: Path | None, default_path: Path
+) -> Path | None:
+    """Run ``log(rec)`` into a new recording: saved to ``save`` (or, without a display, to
+    ``default_path``) through a temporary file, or streamed to a spawned viewer (returns ``None``)."""
+    import rerun as rr
+
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
     if save is None and display_available():
         viewer = console_script("rerun")  # this environment's viewer, found without an activated PATH
         rr.spawn(default_blueprint=layout, recording=rec, executable_path=str(viewer) if viewer.is_file() else None)
-        log_view(rec, view)
+        log(rec)
         rec.flush()
         return None
-    path = Path(save) if save is not None else default_save_path(view)
+    path = Path(save) if save is not None else default_path
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
     rec.save(tmp, default_blueprint=layout)
-    log_view(rec, view)
+    log(rec)
     rec.flush()
     rec.disconnect()
     os.replace(tmp, path)
     return path
 
 
-__all__ = ["APPLICATION_ID", "RobotTrack", "ViewClip", "display_available", "load_view_clip", "show_clip"]
+__all__ = [
+    "APPLICATION_ID",
+    "RobotTrack",
+    "ViewClip",
+    "ViewStream",
+    "display_available",
+    "load_view_clip",
+    "load_view_stream",
+    "show_clip",
+    "show_recording",
+    "show_stream",
+]

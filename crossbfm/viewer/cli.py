@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from crossbfm.errors import ConfigError
 from crossbfm.pipeline.cli_options import ConfigFile, Sets, Workspace, open_from_options
 from crossbfm.pipeline.store import DEFAULT_WORKSPACE
 
@@ -15,14 +16,24 @@ def view(
     clip: Annotated[str | None, typer.Option(help="Clip to show (default: the first ingested clip).")] = None,
     robots: Annotated[list[str] | None, typer.Option("--robots", "-r", help="Robots to show: repeat or comma-separate (default: all retargeted).")] = None,
     save: Annotated[Path | None, typer.Option(help="Write the recording to this .rrd instead of opening a viewer.")] = None,
+    stream: Annotated[Path | None, typer.Option(help="Show this generated latent stream (pipeline generate) instead of a clip.")] = None,
     workspace: Workspace = DEFAULT_WORKSPACE,
     config: ConfigFile = None,
     set_: Sets = None,
 ) -> None:
-    """Show the human and every robot posed per frame, side by side in rerun (an .rrd without a display)."""
-    from crossbfm.viewer import load_view_clip, show_clip
+    """Show the human and every robot posed per frame, side by side in rerun (an .rrd without a display); or a generated latent stream."""
+    from crossbfm.viewer import load_view_clip, load_view_stream, show_clip, show_stream
 
     pipeline = open_from_options(workspace, config, set_)
+    if stream is not None:
+        if clip is not None or robots:
+            raise ConfigError("--stream shows a latent stream alone; drop --clip and --robots")
+        stream_view = load_view_stream(pipeline, stream)
+        written = show_stream(stream_view, save)
+        where = f"saved {written}" if written else "opened in the rerun viewer"
+        modes = ", ".join(stream_view.mode_cosine) or "none (label stage not built)"
+        typer.echo(f"stream {stream_view.name}: {stream_view.num_frames} frames, mode panels: {modes}; {where}")
+        return
     chosen = tuple(name for value in robots or () for name in value.split(",") if name)
     clip_view = load_view_clip(pipeline, clip, chosen)
     written = show_clip(clip_view, save)
