@@ -120,3 +120,17 @@ def test_bad_shapes_are_refused():
     model, _ = model_and_condition()
     with pytest.raises(ValueError, match="at most 16 frames"):
         model(torch.zeros(1, 17, 256), torch.zeros(1), FlowCondition())
+
+
+def test_guidance_with_conditions_given_without_masks():
+    """History and motion given without frame masks count as all valid, and guidance still drops them."""
+    model, condition = model_and_condition()
+    bare = FlowCondition(mode=condition.mode, history=condition.history, motion=condition.motion)
+    masked = FlowCondition(
+        mode=condition.mode, history=condition.history, history_valid=torch.ones(3, 4, dtype=torch.bool),
+        motion=condition.motion, motion_valid=torch.ones(3, 16, dtype=torch.bool),
+    )
+    z, t = noise(), torch.full((3,), 0.6)
+    with torch.no_grad():
+        torch.testing.assert_close(guided_velocity(model, z, t, bare, 2.5, True), guided_velocity(model, z, t, masked, 2.5, False), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(model(z, t, bare.unconditional(CONFIG.null_mode)), model(z, t, FlowCondition()))

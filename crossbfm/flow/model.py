@@ -114,9 +114,9 @@ class FlowCondition:
         return FlowCondition(
             mode=None if self.mode is None else torch.where(keep_mode, self.mode, null_mode),
             history=self.history,
-            history_valid=None if self.history_valid is None else self.history_valid & keep_history[:, None],
+            history_valid=_kept(self.history, self.history_valid, keep_history),
             motion=self.motion,
-            motion_valid=None if self.motion_valid is None else self.motion_valid & keep_motion[:, None],
+            motion_valid=_kept(self.motion, self.motion_valid, keep_motion),
         )
 
     def stacked(self, other: FlowCondition) -> FlowCondition:
@@ -131,13 +131,19 @@ class FlowCondition:
 
     def unconditional(self, null_mode: int) -> FlowCondition:
         """The same batch with every condition in its NULL form (same tensor shapes, for batching)."""
-        return FlowCondition(
-            mode=None if self.mode is None else torch.full_like(self.mode, null_mode),
-            history=self.history,
-            history_valid=None if self.history_valid is None else torch.zeros_like(self.history_valid),
-            motion=self.motion,
-            motion_valid=None if self.motion_valid is None else torch.zeros_like(self.motion_valid),
-        )
+        given = [v for v in (self.mode, self.history, self.motion) if v is not None]
+        if not given:
+            return self
+        drop = torch.zeros(len(given[0]), dtype=torch.bool, device=given[0].device)
+        return self.dropped(drop, drop, drop, null_mode)
+
+
+def _kept(values: torch.Tensor | None, valid: torch.Tensor | None, keep: torch.Tensor) -> torch.Tensor | None:
+    """The frame mask ``(B, L)`` of ``values`` ``(B, L, ...)`` (all valid when not given), cleared where ``keep`` is False."""
+    if values is None:
+        return None
+    given = valid if valid is not None else torch.ones(values.shape[:2], dtype=torch.bool, device=values.device)
+    return given & keep[:, None]
 
 
 def time_embedding(t: torch.Tensor, width: int) -> torch.Tensor:

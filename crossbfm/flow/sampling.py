@@ -32,6 +32,8 @@ def guided_velocity(
     """``v_u + guidance (v_c - v_u)``; a single conditional pass where ``guidance == 1``."""
     if guidance == 1.0:
         return model(z, t, condition)
+    keep = torch.ones(len(z), dtype=torch.bool, device=z.device)
+    condition = condition.dropped(keep, keep, keep, model.config.null_mode)  # explicit masks: both halves stack
     unconditional = condition.unconditional(model.config.null_mode)
     if batched:
         both = model(torch.cat([z, z]), torch.cat([t, t]), condition.stacked(unconditional))
