@@ -78,7 +78,9 @@ def training_step_s(config: FlowConfig, batch: int, steps: int, device: torch.de
     torch.manual_seed(0)
     model = VelocityField(config).to(device).train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-4)
-    sampler = ChunkSampler(corpus, corpus.train_clips, config.modes, chunk_frames=config.chunk_frames, history_frames=config.history_frames)
+    sampler = ChunkSampler(
+        corpus, corpus.train_clips, config.modes, chunk_frames=config.chunk_frames, history_frames=config.history_frames
+    )
     batches = [sampler.batch(sampler.draw(np.random.default_rng([0, s]), batch)).to(device) for s in range(steps + 1)]
     times = []
     for s, chunk_batch in enumerate(batches):
@@ -155,9 +157,13 @@ def main() -> None:
     for column in ("measure", "value", "peer", "ratio"):
         table.add_column(column)
     table.add_row("train tokens/s", f"{tokens_per_s:,.0f}", f"chunks/s {batch / step_s:.2f}", "")
-    table.add_row("model FLOP/s (train)", f"{achieved / 1e9:.1f} G", f"matmul {peak / 1e9:.1f} G", f"MFU {achieved / peak:.2f}")
     table.add_row(
-        "sample 1 chunk, 20 steps, CFG 2.5", f"batched {batched_ms:.1f} ms", f"two passes {two_pass_ms:.1f} ms",
+        "model FLOP/s (train)", f"{achieved / 1e9:.1f} G", f"matmul {peak / 1e9:.1f} G", f"MFU {achieved / peak:.2f}"
+    )
+    table.add_row(
+        "sample 1 chunk, 20 steps, CFG 2.5",
+        f"batched {batched_ms:.1f} ms",
+        f"two passes {two_pass_ms:.1f} ms",
         f"{two_pass_ms / batched_ms:.2f}x",
     )
     Console().print(table)

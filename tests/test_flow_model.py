@@ -58,16 +58,28 @@ def test_dropping_a_condition_is_the_null_token():
     with torch.no_grad():
         full = model(z, t, condition)
         # mode: left out == the NULL row == training dropout of the mode
-        no_mode = model(z, t, FlowCondition(history=condition.history, history_valid=condition.history_valid, motion=condition.motion))
-        null_mode = model(z, t, FlowCondition(**{**condition.__dict__, "mode": torch.full((3,), CONFIG.null_mode), "motion_valid": None}))
+        no_mode = model(
+            z,
+            t,
+            FlowCondition(history=condition.history, history_valid=condition.history_valid, motion=condition.motion),
+        )
+        null_mode = model(
+            z,
+            t,
+            FlowCondition(**{**condition.__dict__, "mode": torch.full((3,), CONFIG.null_mode), "motion_valid": None}),
+        )
         dropped_mode = model(z, t, condition.dropped(drop, keep, keep, CONFIG.null_mode))
         torch.testing.assert_close(no_mode, null_mode)
         torch.testing.assert_close(dropped_mode, null_mode)
         # history: left out == every history frame masked == dropped
-        no_history = model(z, t, FlowCondition(mode=condition.mode, motion=condition.motion, motion_valid=condition.motion_valid))
+        no_history = model(
+            z, t, FlowCondition(mode=condition.mode, motion=condition.motion, motion_valid=condition.motion_valid)
+        )
         torch.testing.assert_close(model(z, t, condition.dropped(keep, drop, keep, CONFIG.null_mode)), no_history)
         # motion: left out == dropped
-        no_motion = model(z, t, FlowCondition(mode=condition.mode, history=condition.history, history_valid=condition.history_valid))
+        no_motion = model(
+            z, t, FlowCondition(mode=condition.mode, history=condition.history, history_valid=condition.history_valid)
+        )
         torch.testing.assert_close(model(z, t, condition.dropped(keep, keep, drop, CONFIG.null_mode)), no_motion)
         # every condition changes the output when given
         for other in (no_mode, no_history, no_motion):
@@ -127,10 +139,18 @@ def test_guidance_with_conditions_given_without_masks():
     model, condition = model_and_condition()
     bare = FlowCondition(mode=condition.mode, history=condition.history, motion=condition.motion)
     masked = FlowCondition(
-        mode=condition.mode, history=condition.history, history_valid=torch.ones(3, 4, dtype=torch.bool),
-        motion=condition.motion, motion_valid=torch.ones(3, 16, dtype=torch.bool),
+        mode=condition.mode,
+        history=condition.history,
+        history_valid=torch.ones(3, 4, dtype=torch.bool),
+        motion=condition.motion,
+        motion_valid=torch.ones(3, 16, dtype=torch.bool),
     )
     z, t = noise(), torch.full((3,), 0.6)
     with torch.no_grad():
-        torch.testing.assert_close(guided_velocity(model, z, t, bare, 2.5, True), guided_velocity(model, z, t, masked, 2.5, False), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(
+            guided_velocity(model, z, t, bare, 2.5, True),
+            guided_velocity(model, z, t, masked, 2.5, False),
+            atol=1e-5,
+            rtol=1e-5,
+        )
         torch.testing.assert_close(model(z, t, bare.unconditional(CONFIG.null_mode)), model(z, t, FlowCondition()))

@@ -11,16 +11,24 @@ import json
 
 import numpy as np
 import pytest
-
 from cli_procs import ForkServer
+
 from crossbfm.bfm.labels_io import read_labels_metadata, read_latent_labels
 from crossbfm.datasets.mcap_io import McapReader
 from crossbfm.flow.dataset import clip_mode
 
 GRAPH = "flow_stages:STAGES"
 TINY = [
-    "flow.width=32", "flow.layers=1", "flow.heads=4", "flow.epochs=2", "flow.steps_per_epoch=2",
-    "flow.batch_chunks=4", "flow.eval_frames=70", "flow.sample_steps=3", "flow.threads=1", "flow.device=cpu",
+    "flow.width=32",
+    "flow.layers=1",
+    "flow.heads=4",
+    "flow.epochs=2",
+    "flow.steps_per_epoch=2",
+    "flow.batch_chunks=4",
+    "flow.eval_frames=70",
+    "flow.sample_steps=3",
+    "flow.threads=1",
+    "flow.device=cpu",
 ]
 
 
@@ -104,7 +112,17 @@ def test_generate_refuses_bad_requests(server, workspace, tmp_path):
     bad_clip = server.run("generate", "--history-from", "walk1_subjct1", "--out", str(out), *args)
     assert bad_clip.returncode == 2 and "did you mean 'walk1_subject1'" in bad_clip.stderr
     assert not out.exists()
-    empty = server.run("generate", "--mode", "walk", "--out", str(tmp_path / "w.mcap"), "--workspace", str(tmp_path / "none"), "--graph", GRAPH)
+    empty = server.run(
+        "generate",
+        "--mode",
+        "walk",
+        "--out",
+        str(tmp_path / "w.mcap"),
+        "--workspace",
+        str(tmp_path / "none"),
+        "--graph",
+        GRAPH,
+    )
     assert empty.returncode == 2 and "pipeline run --until flow" in empty.stderr
 
 

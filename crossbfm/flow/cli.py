@@ -21,10 +21,16 @@ from crossbfm.pipeline.store import DEFAULT_WORKSPACE
 
 def generate(
     out: Annotated[Path, typer.Option("--out", help="The latent stream to write (.mcap, the labels' schema).")],
-    mode: Annotated[str | None, typer.Option(help="Behaviour to generate (a mode the model was trained on; default: none).")] = None,
+    mode: Annotated[
+        str | None, typer.Option(help="Behaviour to generate (a mode the model was trained on; default: none).")
+    ] = None,
     seconds: Annotated[float, typer.Option(min=0.0, help="Length of the stream [s] at the corpus frame rate.")] = 10.0,
-    history_from: Annotated[str | None, typer.Option(help="Continue from the last 16 latents of this clip (label stage).")] = None,
-    guidance: Annotated[float, typer.Option(help="Classifier-free guidance weight (1: conditional model alone).")] = 2.5,
+    history_from: Annotated[
+        str | None, typer.Option(help="Continue from the last 16 latents of this clip (label stage).")
+    ] = None,
+    guidance: Annotated[
+        float, typer.Option(help="Classifier-free guidance weight (1: conditional model alone).")
+    ] = 2.5,
     steps: Annotated[int, typer.Option(min=1, help="Euler steps per chunk.")] = 20,
     seed: Annotated[int, typer.Option(help="Seed of the sampling noise.")] = 0,
     workspace: Workspace = DEFAULT_WORKSPACE,
@@ -78,7 +84,9 @@ def generate(
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     write_latent_labels(out, stream, fps, metadata)
-    typer.echo(f"wrote {out}: {frames} frames ({frames / fps:.2f} s at {fps:g} fps), mode {mode or 'none'}, guidance {guidance:g}")
+    typer.echo(
+        f"wrote {out}: {frames} frames ({frames / fps:.2f} s at {fps:g} fps), mode {mode or 'none'}, guidance {guidance:g}"
+    )
 
 
 def register(app: typer.Typer) -> None:

@@ -92,7 +92,12 @@ class ChunkBatch:
 
     def to(self, device: torch.device) -> ChunkBatch:
         c = self.condition
-        moved = FlowCondition(*(None if v is None else v.to(device) for v in (c.mode, c.history, c.history_valid, c.motion, c.motion_valid)))
+        moved = FlowCondition(
+            *(
+                None if v is None else v.to(device)
+                for v in (c.mode, c.history, c.history_valid, c.motion, c.motion_valid)
+            )
+        )
         return ChunkBatch(self.target.to(device), moved)
 
 

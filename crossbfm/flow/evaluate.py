@@ -112,20 +112,28 @@ def evaluate_generator(
     streams = {name: generated[i * len(held_out) : (i + 1) * len(held_out)] for i, name in enumerate(STREAM_SETS)}
     real_by_mode: dict[str, np.ndarray] = {}
     for clip, mode in zip(held_out, clip_modes, strict=True):
-        real_by_mode[mode] = np.concatenate([real_by_mode.get(mode, np.zeros((0, model.config.latent_dim))), corpus.latents[clip]])
+        real_by_mode[mode] = np.concatenate(
+            [real_by_mode.get(mode, np.zeros((0, model.config.latent_dim))), corpus.latents[clip]]
+        )
     results: dict[str, object] = {
         "held_out_clips": len(held_out),
         "stream_frames": frames,
         "real": {
             "smoothness": smoothness([corpus.latents[c] for c in held_out]),
-            "probe_accuracy": _mean(probe.accuracy(corpus.latents[c], modes.index(m)) for c, m in zip(held_out, clip_modes, strict=True)),
+            "probe_accuracy": _mean(
+                probe.accuracy(corpus.latents[c], modes.index(m)) for c, m in zip(held_out, clip_modes, strict=True)
+            ),
         },
     }
     for name in STREAM_SETS:
         results[name] = {
-            "nn_cosine": _mean(nearest_cosine(s, real_by_mode[m]) for s, m in zip(streams[name], clip_modes, strict=True)),
+            "nn_cosine": _mean(
+                nearest_cosine(s, real_by_mode[m]) for s, m in zip(streams[name], clip_modes, strict=True)
+            ),
             "smoothness": smoothness(list(streams[name])),
-            "probe_accuracy": _mean(probe.accuracy(s, modes.index(m)) for s, m in zip(streams[name], clip_modes, strict=True)),
+            "probe_accuracy": _mean(
+                probe.accuracy(s, modes.index(m)) for s, m in zip(streams[name], clip_modes, strict=True)
+            ),
         }
     results["per_mode_nn_cosine"] = _per_mode(streams["conditional"], clip_modes, real_by_mode)
     return results

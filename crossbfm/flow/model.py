@@ -109,7 +109,9 @@ class FlowCondition:
     motion: torch.Tensor | None = None
     motion_valid: torch.Tensor | None = None
 
-    def dropped(self, keep_mode: torch.Tensor, keep_history: torch.Tensor, keep_motion: torch.Tensor, null_mode: int) -> FlowCondition:
+    def dropped(
+        self, keep_mode: torch.Tensor, keep_history: torch.Tensor, keep_motion: torch.Tensor, null_mode: int
+    ) -> FlowCondition:
         """Per-chunk condition dropout: where ``keep_*`` ``(B,)`` is False, the condition becomes NULL."""
         return FlowCondition(
             mode=None if self.mode is None else torch.where(keep_mode, self.mode, null_mode),
@@ -194,7 +196,11 @@ class FlowBlock(nn.Module):
         return x.transpose(1, 2).reshape(batch, length, heads * head_width)
 
     def forward(
-        self, x: torch.Tensor, memory: torch.Tensor, memory_mask: torch.Tensor, rotary: tuple[torch.Tensor, torch.Tensor]
+        self,
+        x: torch.Tensor,
+        memory: torch.Tensor,
+        memory_mask: torch.Tensor,
+        rotary: tuple[torch.Tensor, torch.Tensor],
     ) -> torch.Tensor:
         q, k, v = (self._split(p) for p in self.self_qkv(self.self_norm(x)).chunk(3, dim=-1))
         q, k = apply_rotary(q, *rotary), apply_rotary(k, *rotary)
@@ -233,7 +239,9 @@ class VelocityField(nn.Module):
         if condition.history is not None:
             history = condition.history
             if history.shape[1:] != (cfg.history_frames, cfg.latent_dim):
-                raise ValueError(f"history must be (B, {cfg.history_frames}, {cfg.latent_dim}), got {tuple(history.shape)}")
+                raise ValueError(
+                    f"history must be (B, {cfg.history_frames}, {cfg.latent_dim}), got {tuple(history.shape)}"
+                )
             tokens.append(self.history_proj(history) + self.history_slots)
             given = condition.history_valid
             valid.append(given if given is not None else torch.ones(history.shape[:2], dtype=torch.bool, device=device))

@@ -30,7 +30,11 @@ TRAIN_EPOCH = MessageType(
     (
         Field("epoch", "int64"),
         Field("train_loss", "double", doc="mean flow-matching loss (MSE per latent dimension) of the epoch's steps"),
-        Field("held_out_loss", "double", doc="flow loss on fixed held-out chunks, every condition given (NaN without held-out clips)"),
+        Field(
+            "held_out_loss",
+            "double",
+            doc="flow loss on fixed held-out chunks, every condition given (NaN without held-out clips)",
+        ),
     ),
     doc="One epoch (steps_per_epoch optimisation steps) of the latent generator.",
 )

@@ -126,14 +126,20 @@ def train_flow(
     model = VelocityField(model_config).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     sampler = ChunkSampler(
-        corpus, corpus.train_clips, model_config.modes,
-        chunk_frames=model_config.chunk_frames, history_frames=model_config.history_frames,
+        corpus,
+        corpus.train_clips,
+        model_config.modes,
+        chunk_frames=model_config.chunk_frames,
+        history_frames=model_config.history_frames,
     )
     held_out_clips = corpus.clips_with_chunks(corpus.validation_clips, model_config.chunk_frames)
     held_out = (
         ChunkSampler(
-            corpus, held_out_clips, model_config.modes,
-            chunk_frames=model_config.chunk_frames, history_frames=model_config.history_frames,
+            corpus,
+            held_out_clips,
+            model_config.modes,
+            chunk_frames=model_config.chunk_frames,
+            history_frames=model_config.history_frames,
         )
         if held_out_clips
         else None
@@ -154,7 +160,9 @@ def train_flow(
             for step in range(epoch * config.steps_per_epoch, (epoch + 1) * config.steps_per_epoch):
                 picks = sampler.draw(np.random.default_rng([config.seed, TRAIN_STREAM, step]), config.batch_chunks)
                 batch = sampler.batch(picks).to(device)
-                loss = flow_matching_loss(model, batch, seeded_generator(config.seed, TRAIN_STREAM, step), config.condition_dropout)
+                loss = flow_matching_loss(
+                    model, batch, seeded_generator(config.seed, TRAIN_STREAM, step), config.condition_dropout
+                )
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_norm)

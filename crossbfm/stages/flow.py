@@ -80,7 +80,10 @@ def budget(p: FlowParams) -> FlowBudget:
     """The preset's budget, with explicit values taking precedence."""
     base = PRESETS[p.preset]
     return FlowBudget(
-        **{name: getattr(p, name) if getattr(p, name) is not None else getattr(base, name) for name in FlowBudget.__dataclass_fields__}
+        **{
+            name: getattr(p, name) if getattr(p, name) is not None else getattr(base, name)
+            for name in FlowBudget.__dataclass_fields__
+        }
     )
 
 
@@ -95,13 +98,24 @@ def flow_configs(p: FlowParams, modes: Sequence[str]) -> tuple[FlowConfig, FlowT
     if p.eval_frames <= 0 or p.sample_steps <= 0:
         raise ConfigError(f"flow eval_frames={p.eval_frames} and sample_steps={p.sample_steps} must be positive")
     model = FlowConfig(
-        modes=tuple(modes), width=b.width, layers=b.layers, heads=b.heads, ff_multiplier=p.ff_multiplier,
-        chunk_frames=p.chunk_frames, history_frames=p.history_frames,
+        modes=tuple(modes),
+        width=b.width,
+        layers=b.layers,
+        heads=b.heads,
+        ff_multiplier=p.ff_multiplier,
+        chunk_frames=p.chunk_frames,
+        history_frames=p.history_frames,
     )
     train = FlowTrainConfig(
-        epochs=b.epochs, steps_per_epoch=b.steps_per_epoch, batch_chunks=b.batch_chunks,
-        learning_rate=p.learning_rate, weight_decay=p.weight_decay, grad_clip_norm=p.grad_clip_norm,
-        condition_dropout=p.condition_dropout, seed=p.seed, device=p.device,
+        epochs=b.epochs,
+        steps_per_epoch=b.steps_per_epoch,
+        batch_chunks=b.batch_chunks,
+        learning_rate=p.learning_rate,
+        weight_decay=p.weight_decay,
+        grad_clip_norm=p.grad_clip_norm,
+        condition_dropout=p.condition_dropout,
+        seed=p.seed,
+        device=p.device,
     )
     return model, train
 
@@ -135,8 +149,15 @@ class FlowStage(Stage):
         model_config, train_config = flow_configs(p, corpus.modes)
         with DeterministicTorch(p.threads):
             return run_flow(
-                corpus, model_config, train_config, scratch_dir=ctx.scratch_dir, out_dir=out_dir,
-                eval_frames=p.eval_frames, sample_steps=p.sample_steps, guidance=p.guidance, progress=True,
+                corpus,
+                model_config,
+                train_config,
+                scratch_dir=ctx.scratch_dir,
+                out_dir=out_dir,
+                eval_frames=p.eval_frames,
+                sample_steps=p.sample_steps,
+                guidance=p.guidance,
+                progress=True,
             )
 
     def finalize(self, ctx: StageContext, units: Mapping[str, UnitRecord], out_dir: Path) -> Mapping[str, object]:
@@ -170,7 +191,9 @@ def load_flow_corpus(ctx: StageContext) -> FlowCorpus:
     train, validation, _ = read_split(ctx.input("ingest").file("catalog.json"))
     robot = ctx.params.motion_robot
     label, align = ctx.input("label"), ctx.input("align")
-    latents = {c: read_latent_labels(upstream_file(label, c, LABELS_FILE, f"clip {c!r} labels")) for c in train + validation}
+    latents = {
+        c: read_latent_labels(upstream_file(label, c, LABELS_FILE, f"clip {c!r} labels")) for c in train + validation
+    }
     motion = {
         c: read_canonical(upstream_file(align, unit_name(c, robot), CANONICAL_FILE, f"clip {c!r} robot {robot!r}"))
         for c in train + validation

@@ -74,6 +74,9 @@ def log_stream(rec, view: ViewStream) -> None:
 
     frames = np.arange(view.num_frames)
     indexes = [rr.TimeColumn(FRAME_TIMELINE, sequence=frames), rr.TimeColumn(TIME_TIMELINE, duration=frames / view.fps)]
-    series = {"/stream/frame_cosine": view.frame_cosine, **{f"/stream/mode_cosine/{m}": c for m, c in view.mode_cosine.items()}}
+    series = {
+        "/stream/frame_cosine": view.frame_cosine,
+        **{f"/stream/mode_cosine/{m}": c for m, c in view.mode_cosine.items()},
+    }
     for path, values in series.items():
         rec.send_columns(path, indexes=indexes, columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64)))
