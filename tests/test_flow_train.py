@@ -1,5 +1,4 @@
-"""Training of the latent generator: exact resume, overfitting one chunk and sampling it back,
-autoregressive chunks that join without a jump."""
+"""Training of the latent generator: exact resume after an interruption, chunk drawing."""
 
 from __future__ import annotations
 
@@ -10,9 +9,7 @@ import torch
 from crossbfm.encoder.synthetic import synthetic_corpus
 from crossbfm.errors import InputError
 from crossbfm.flow.dataset import ChunkSampler, FlowCorpus
-from crossbfm.flow.evaluate import unit_rows
 from crossbfm.flow.model import FlowConfig
-from crossbfm.flow.sampling import StreamRequest, generate_streams
 from crossbfm.flow.train import FlowTrainConfig, train_flow
 
 torch.set_num_threads(1)
@@ -58,6 +55,11 @@ def test_chunks_are_drawn_whole_with_masked_history():
     np.testing.assert_array_equal(batch.condition.history[2].numpy(), corpus.latents[clip][6:10])
     assert batch.condition.history_valid.tolist() == [[False] * 4, [False, False, True, True], [True] * 4]
     assert batch.condition.mode.tolist() == [TINY.modes.index("walk")] * 3
-    short = FlowCorpus({"walk1_subject1": corpus.latents[clip][:10]}, {"walk1_subject1": corpus.motion[clip][:10]}, ("walk1_subject1",), ())
+    short = FlowCorpus(
+        {"walk1_subject1": corpus.latents[clip][:10]},
+        {"walk1_subject1": corpus.motion[clip][:10]},
+        ("walk1_subject1",),
+        (),
+    )
     with pytest.raises(InputError, match="16 frames of one chunk"):
         ChunkSampler(short, short.train_clips, TINY.modes, chunk_frames=16, history_frames=4)

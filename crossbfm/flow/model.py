@@ -149,7 +149,7 @@ def _kept(values: torch.Tensor | None, valid: torch.Tensor | None, keep: torch.T
 
 
 def time_embedding(t: torch.Tensor, width: int) -> torch.Tensor:
-    """Sinusoidal embedding ``(B, width)`` of flow times ``t`` ``(B,)`` in [0, 1] (scaled by 1000)."""
+    """Sinusoidal embedding ``(B, width)`` of flow times ``t`` ``(B,)`` in [0, 1] (scaled by 1000, as DiT does)."""
     half = width // 2
     frequency = torch.exp(-math.log(10_000.0) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
     angle = 1000.0 * t.float()[:, None] * frequency[None, :]
