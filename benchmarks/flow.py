@@ -10,6 +10,13 @@
   encoder benchmark's measurement);
 * sampling latency of one 64-frame chunk (20 Euler steps, guidance 2.5): classifier-free guidance
   as two forward passes per step against one batched pass of twice the batch, side by side.
+
+Measured on this project's 2-core CPU machine, 1 thread, under a load average of about 20 (other
+jobs; the figures are noisy, and an MFU above 1 shows the matmul peak was measured at a worse
+moment than the steps): embedded (W=256, 2 layers, 1.84 M parameters, batch 16) 1,032 train
+tokens/s, MFU 0.91, one chunk 1.39 s batched vs 1.69 s in two passes (1.21x); paper (W=512,
+6 layers, 19.45 M parameters, batch 8) 249 tokens/s, MFU 1.50, one chunk 16.6 s batched vs 16.3 s
+in two passes (0.98x). No GPU figure: no GPU was available to this work.
 """
 
 from __future__ import annotations
