@@ -93,7 +93,9 @@ def test_planning_a_run_imports_no_numerical_library(tmp_path):
     assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
 
 
-@pytest.mark.parametrize("package", ["crossbfm.bfm", "crossbfm.robots", "crossbfm.retarget", "crossbfm.release"])
+@pytest.mark.parametrize(
+    "package", ["crossbfm.bfm", "crossbfm.encoder", "crossbfm.flow", "crossbfm.release", "crossbfm.retarget", "crossbfm.robots"]
+)
 def test_lazy_package_namespaces_export_what_they_list(package):
     module = __import__(package, fromlist=["__all__"])
     for name in module.__all__:

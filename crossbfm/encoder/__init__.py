@@ -11,36 +11,19 @@ Public API (heavy: imports torch; stage modules import it inside their methods):
 * :func:`save_encoder`, :func:`load_encoder` — ``encoder.safetensors``.
 """
 
-from crossbfm.encoder.checkpoint import load_encoder, save_encoder
-from crossbfm.encoder.dataset import ClipSpan, EncoderCorpus, MultiRobotWindowDataset, WindowBatch
-from crossbfm.encoder.metrics import evaluate_encoder, latent_metrics, mean_cosine, predict_clips
-from crossbfm.encoder.model import CrossEmbodimentEncoder, EncoderConfig, parameter_count
-from crossbfm.encoder.run import run_variant
-from crossbfm.encoder.streaming import StreamingEncoder, encode_sequence
-from crossbfm.encoder.train import TrainConfig, TrainResult, train_encoder
-from crossbfm.encoder.variants import VariantSpec, plan_variants, scaling_spans
+import lazy_loader
 
-__all__ = [
-    "ClipSpan",
-    "CrossEmbodimentEncoder",
-    "EncoderConfig",
-    "EncoderCorpus",
-    "MultiRobotWindowDataset",
-    "StreamingEncoder",
-    "TrainConfig",
-    "TrainResult",
-    "VariantSpec",
-    "WindowBatch",
-    "encode_sequence",
-    "evaluate_encoder",
-    "latent_metrics",
-    "load_encoder",
-    "mean_cosine",
-    "parameter_count",
-    "plan_variants",
-    "predict_clips",
-    "run_variant",
-    "save_encoder",
-    "scaling_spans",
-    "train_encoder",
-]
+# Loaded on first use (torch, MCAP): planning a run may import this package's light modules.
+__getattr__, __dir__, __all__ = lazy_loader.attach(
+    __name__,
+    submod_attrs={
+        "checkpoint": ["load_encoder", "save_encoder"],
+        "dataset": ["ClipSpan", "EncoderCorpus", "MultiRobotWindowDataset", "WindowBatch"],
+        "metrics": ["evaluate_encoder", "latent_metrics", "mean_cosine", "predict_clips"],
+        "model": ["CrossEmbodimentEncoder", "EncoderConfig", "parameter_count"],
+        "run": ["run_variant"],
+        "streaming": ["StreamingEncoder", "encode_sequence"],
+        "train": ["TrainConfig", "TrainResult", "train_encoder"],
+        "variants": ["VariantSpec", "plan_variants", "scaling_spans"],
+    },
+)
