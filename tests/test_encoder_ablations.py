@@ -65,7 +65,8 @@ def test_cross_agreement_of_one_model_is_its_agreement_of_fresh_models_the_rando
     same = cross_encoder_tables({r: first for r in robots}, corpus, context_frames=64, seed=0)
     assert same == within
     fresh = cross_encoder_tables({"robot_a": first, "robot_b": second}, corpus, context_frames=64, seed=0)
-    assert within["agreement"]["robot_a|robot_b"] > 0.2  # one untrained model agrees with itself
+    # one untrained model agrees with itself across robots clearly above the random level
+    assert within["agreement"]["robot_a|robot_b"] - within["agreement_random"]["robot_a|robot_b"] > 0.08
     assert abs(fresh["agreement"]["robot_a|robot_b"] - fresh["agreement_random"]["robot_a|robot_b"]) < 0.1
 
 
