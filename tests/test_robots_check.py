@@ -33,7 +33,8 @@ def test_shipped_robot_follows_g1_conventions(name, shared, monkeypatch):
     result = check_robot(name)
     assert result.failures == (), [(s.slot, s.error_rad, s.note) for s in result.failures]
     checked = [s for s in result.slots if s.status == "ok"]
-    assert len(checked) >= 8, result.slots  # legs and arms are really compared, not skipped
+    # limbs are really compared, not skipped (the Berkeley Humanoid has 12 leg joints, its canted hips approximate)
+    assert len(checked) >= min(8, len(result.slots) // 2), result.slots
     assert all(s.error_rad <= 0.6 for s in checked)
     assert {s.status for s in result.slots} <= {"ok", "approximate", "not checked"}
 

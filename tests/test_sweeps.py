@@ -345,9 +345,10 @@ def test_stage_writes_the_table_csv_and_plot(workspace):
     assert float(rows["shift__4"]["gap_remaining"]) < 0.95 and float(rows["noise__0.2"]["gap_remaining"]) < 0.95
     assert rows["bias__x8"]["magnitude_unit"] == "x 0.027 rad rms"
     markdown = entry.file("corruption.md").read_text()
+    clean_row = next(line for line in markdown.splitlines() if line.startswith("| clean | 0 | "))
+    assert abs(float(clean_row.split("|")[3]) - float(rows["clean"]["alignment"])) <= 1e-4  # the CSV's figure
     assert (
-        "| clean | 0 | 0.7" in markdown
-        and "| bias__x8 | 8 x 0.027 rad rms |" in markdown
+        "| bias__x8 | 8 x 0.027 rad rms |" in markdown
         and "Tracking: no tracker" in markdown
     )
     png = entry.file("corruption.png").read_bytes()

@@ -13,11 +13,13 @@ from crossbfm.pipeline.engine import Pipeline
 from crossbfm.pipeline.registry import DEFAULT_STAGES, StageGraph
 from crossbfm.stages.sweep import SweepStage, TrackingSweepStage
 
-SWEEP_STAGES = tuple(DEFAULT_STAGES[:6]) + (SweepStage,)
-"""ingest .. encoder, tracker, sweep. The sweep does not read the tracker stage (it never runs
-here); it is in the graph so that one configuration, ``tracker.*`` settings included, opens both graphs."""
-SWEEP_TRACKING_STAGES = tuple(DEFAULT_STAGES[:6]) + (TrackingSweepStage,)
-"""ingest .. encoder, tracker, sweep with the closed-loop tracking columns."""
+_UP_TO_TRACKER = DEFAULT_STAGES[: [stage.name for stage in DEFAULT_STAGES].index("tracker") + 1]
+SWEEP_STAGES = (*_UP_TO_TRACKER, SweepStage)
+"""The default graph from ingest to the tracker, then the sweep. The sweep does not read the tracker
+stage (it never runs here); it is in the graph so that one configuration, ``tracker.*`` settings
+included, opens both graphs."""
+SWEEP_TRACKING_STAGES = (*_UP_TO_TRACKER, TrackingSweepStage)
+"""The same with the sweep's closed-loop tracking columns."""
 
 
 def sweep_graph(tracking: bool = False) -> StageGraph:
