@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Mapping
+from functools import cached_property
 from typing import Any, Protocol
 
 
@@ -61,14 +63,21 @@ class RichReporter:
     """One progress bar per stage that runs units; one line per cached or finished stage."""
 
     def __init__(self, quiet: bool = False):
-        from rich.console import Console
-
-        self.console = Console(stderr=True, quiet=quiet)
+        self.quiet = quiet
         self._progress = None
         self._task = None
 
+    @cached_property
+    def console(self):
+        """rich's console, made on first use: a run with every stage cached prints plain lines and
+        does not pay for importing rich."""
+        from rich.console import Console
+
+        return Console(stderr=True, quiet=self.quiet)
+
     def stage_cached(self, stage: str, key: str) -> None:
-        self.console.print(f"[dim]{stage:<9}[/dim] cached  {key[:12]}")
+        if not self.quiet:
+            print(f"{stage:<9} cached  {key[:12]}", file=sys.stderr, flush=True)
 
     def stage_started(self, stage: str, total: int, reused: int) -> None:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
