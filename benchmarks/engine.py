@@ -15,6 +15,13 @@ interleaved runs: 2.36 s before (code fingerprints re-parsed every module: ~1 s)
 (AST cache; the per-output check of its 225 outputs 31 ms, the full re-hash of 113 MB 0.54 s).
 What remains is mostly importing the CLI (~0.6 s, numpy ~0.23 s of it).
 
+Then (no-op ``run --until encoder`` on a default workspace, load average below 1, 2 cores): 1.31 s
+wall before, 1.07-1.22 s after planning stopped importing numpy, torch, mujoco, rich and
+``importlib.metadata`` (lazy package namespaces, versions from dist-info names, robot-model digests
+reused by stat), with Python start-up at 0.05-0.07 s: +1.0-1.15 s, so the < 1 s target is still
+missed. In process: importing the CLI 0.31 s, typer's argument parsing 0.33 s (typer 0.29 coerces
+values through pydantic, which it imports then), the engine's keys and per-output checks 0.11-0.19 s.
+
     python benchmarks/engine.py [--units 256] [--hash-mb 1024] [--json FILE]
 """
 
