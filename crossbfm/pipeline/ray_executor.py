@@ -105,6 +105,10 @@ class RayExecutor:
                         outcome = UnitOutcome(submitted[ref], None, f"worker died: {exc!r:.500}", unexpected=True)
                     yield outcome
         except BaseException:  # Ctrl-C, or the caller stopped early: cancel what is outstanding
+            # not force=True: killing workers while their replies are in flight trips a check in
+            # Ray 2.60's task manager that aborts the driver ("Tried to complete task that was not
+            # pending"); an interrupted unit publishes nothing (atomic publish), so a
+            # KeyboardInterrupt in the task is enough
             for ref in pending:
-                ray.cancel(ref, force=True)
+                ray.cancel(ref, force=False)
             raise
