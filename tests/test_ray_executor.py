@@ -170,24 +170,38 @@ def _read(path: Path) -> str:
         return ""
 
 
-@pytest.mark.slow
-def test_ctrl_c_cancels_the_outstanding_tasks_and_exits_130(cluster_env, tmp_path):
+RAY_ABORT = "You have likely discovered a bug in Ray"
+"""What Ray 2.60's driver prints when its task manager aborts the process while tasks are being
+cancelled (a C++ check, "Tried to complete task that was not pending"): not the toolkit's handling."""
+
+
+def _interrupt_a_run(cluster_env, workspace: Path) -> tuple[subprocess.Popen, str]:
     proc = subprocess.Popen(
-        _ray_cmd(cluster_env, tmp_path, "run", *SLOW),
+        _ray_cmd(cluster_env, workspace, "run", *SLOW),
         env=cluster_env,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
-    _wait_for(lambda: len(_published_units(tmp_path, "source")) >= 1, timeout_s=120)
+    _wait_for(lambda: len(_published_units(workspace, "source")) >= 1, timeout_s=120)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
+    return proc, err
+
+
+@pytest.mark.slow
+def test_ctrl_c_cancels_the_outstanding_tasks_and_exits_130(cluster_env, tmp_path):
+    for attempt in range(3):  # a run Ray itself aborted says nothing of ours: try a fresh workspace
+        workspace = tmp_path / f"attempt{attempt}"
+        proc, err = _interrupt_a_run(cluster_env, workspace)
+        if proc.returncode == 130 or RAY_ABORT not in err:
+            break
     assert proc.returncode == 130 and "interrupted" in err, err[-3000:]
-    done = len(_published_units(tmp_path, "source"))
+    done = len(_published_units(workspace, "source"))
     assert done < 6
     time.sleep(2 * 1.5)  # longer than a unit: a task left running would publish meanwhile
-    assert len(_published_units(tmp_path, "source")) == done
-    _verify(cluster_env, tmp_path)
+    assert len(_published_units(workspace, "source")) == done
+    _verify(cluster_env, workspace)
 
 
 def test_two_attempts_finishing_the_same_unit_publish_it_once(tmp_path):
