@@ -56,11 +56,11 @@ class EncoderCorpus:
             if clip not in self.labels:
                 raise InputError(f"clip {clip!r}: no latent labels (label stage)")
             label = self.labels[clip]
-            _check_array(label, LATENT_DIM, f"labels of clip {clip!r}")
+            check_frame_array(label, LATENT_DIM, f"labels of clip {clip!r}")
             for robot, clips in self.features.items():
                 if clip not in clips:
                     raise InputError(f"clip {clip!r} robot {robot!r}: no canonical features (align stage)")
-                _check_array(clips[clip], CANONICAL_DIM, f"features of clip {clip!r} robot {robot!r}")
+                check_frame_array(clips[clip], CANONICAL_DIM, f"features of clip {clip!r} robot {robot!r}")
                 if len(clips[clip]) != len(label):
                     raise InputError(
                         f"clip {clip!r} robot {robot!r}: {len(clips[clip])} canonical frames but "
@@ -79,7 +79,8 @@ class EncoderCorpus:
         return tuple(ClipSpan(clip, 0, self.clip_frames(clip)) for clip in self.train_clips)
 
 
-def _check_array(array: np.ndarray, width: int, what: str) -> None:
+def check_frame_array(array: np.ndarray, width: int, what: str) -> None:
+    """``array`` is ``(T > 0, width)`` and finite; else an InputError naming ``what``, frame and column."""
     if array.ndim != 2 or array.shape[1] != width or len(array) == 0:
         raise InputError(f"{what}: shape {array.shape}, expected (T>0, {width})")
     bad = ~np.isfinite(array)

@@ -18,6 +18,7 @@ import torch
 
 from crossbfm.datasets.canonical import CANONICAL_DIM
 from crossbfm.datasets.catalog import parse_clip_name
+from crossbfm.encoder.dataset import check_frame_array
 from crossbfm.encoder.model import LATENT_DIM
 from crossbfm.errors import InputError
 from crossbfm.flow.model import FlowCondition
@@ -52,8 +53,8 @@ class FlowCorpus:
         for clip in self.train_clips + self.validation_clips:
             if clip not in self.latents or clip not in self.motion:
                 raise InputError(f"clip {clip!r}: no latents or no motion features in the flow corpus")
-            _check(self.latents[clip], LATENT_DIM, f"latents of clip {clip!r}")
-            _check(self.motion[clip], CANONICAL_DIM, f"motion features of clip {clip!r}")
+            check_frame_array(self.latents[clip], LATENT_DIM, f"latents of clip {clip!r}")
+            check_frame_array(self.motion[clip], CANONICAL_DIM, f"motion features of clip {clip!r}")
             if len(self.latents[clip]) != len(self.motion[clip]):
                 raise InputError(
                     f"clip {clip!r}: {len(self.latents[clip])} latent frames but {len(self.motion[clip])} motion frames"
@@ -72,15 +73,6 @@ class FlowCorpus:
     def clips_with_chunks(self, clips: Sequence[str], chunk_frames: int) -> tuple[str, ...]:
         """The clips of ``clips`` with at least one whole chunk."""
         return tuple(c for c in clips if len(self.latents[c]) >= chunk_frames)
-
-
-def _check(array: np.ndarray, width: int, what: str) -> None:
-    if array.ndim != 2 or array.shape[1] != width or len(array) == 0:
-        raise InputError(f"{what}: shape {array.shape}, expected (T>0, {width})")
-    bad = ~np.isfinite(array)
-    if bad.any():
-        frame, column = np.argwhere(bad)[0]
-        raise InputError(f"{what}: non-finite value at frame {frame}, column {column}")
 
 
 @dataclass(frozen=True)
