@@ -185,6 +185,11 @@ def matrix_to_rotvec(m: np.ndarray) -> np.ndarray:
 
 
 
+# Component planes: a quaternion array held as its w, x, y, z arrays (each ``(...)``, often one
+# contiguous ``(T,)`` row per joint) rather than one ``(..., 4)`` array. Whole-clip kinematics run on
+# planes: every operation reads and writes contiguous memory, with no stacking. The arithmetic is
+# term for term that of quat_mul / quat_rotate, so results are bit-identical to them.
+
 # Hamilton product by components: output k = sum of sign * p[i] * q[j] over these (sign, i, j).
 _HAMILTON_TERMS = (
     ((1, 0, 0), (-1, 1, 1), (-1, 2, 2), (-1, 3, 3)),
@@ -194,33 +199,64 @@ _HAMILTON_TERMS = (
 )
 
 
-def _quat_mul_planes(p: list, q: list) -> list:
-    """``quat_mul`` on lists of 4 component arrays, where ``None`` is an exactly-zero component."""
-    out = []
-    for terms in _HAMILTON_TERMS:
+def quat_mul_planes(p: list, q: list, out: list | None = None) -> list:
+    """``quat_mul`` on lists of 4 component planes, where ``None`` is an exactly-zero component.
+
+    With ``out`` (4 preallocated planes, none of them aliasing ``p`` or ``q``) the result is
+    written there; a component with no term (both factors' parts zero) stays ``None``.
+    """
+    result = []
+    for k, terms in enumerate(_HAMILTON_TERMS):
         acc = None
         for sign, i, j in terms:
             if p[i] is None or q[j] is None:
                 continue
-            term = p[i] * q[j]
-            acc = (term if sign > 0 else -term) if acc is None else (acc + term if sign > 0 else acc - term)
-        out.append(acc)
-    return out
+            if acc is None:
+                acc = np.multiply(p[i], q[j], out=None if out is None else out[k])
+                if sign < 0:
+                    np.negative(acc, out=acc)
+            elif sign > 0:
+                acc += p[i] * q[j]
+            else:
+                acc -= p[i] * q[j]
+        result.append(acc)
+    return result
 
 
-def quat_from_intrinsic_axes(angles_rad: np.ndarray, axes: np.ndarray) -> np.ndarray:
-    """Quaternions (..., 4) of intrinsic rotations by ``angles_rad[..., i]`` about unit ``axes[i]`` (k, 3).
+def _cross_planes(a: list, b: list) -> list:
+    """``np.cross`` on 3 component planes (the same products and differences)."""
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 
-    ``R = R(axes[0], a0) @ R(axes[1], a1) @ ...`` -- BVH channel order, with the axes already
-    expressed in the target frame. Works on component planes and skips zero axis components, so
-    coordinate axes (the usual case) cost a few multiplies per element: fast enough for decoding
-    whole motion files.
+
+def quat_rotate_planes(q: list, v: list) -> list:
+    """``quat_rotate`` on planes: 4 quaternion planes rotate 3 vector planes (or scalars)."""
+    xyz = q[1:]
+    t = [2.0 * c for c in _cross_planes(xyz, v)]
+    return [v_i + q[0] * t_i + c_i for v_i, t_i, c_i in zip(v, t, _cross_planes(xyz, t), strict=True)]
+
+
+def quat_planes_from_intrinsic_axes(angles_rad: np.ndarray, axes: np.ndarray) -> list:
+    """Planes (4 arrays ``(...)``) of intrinsic rotations by ``angles_rad[i]`` about unit ``axes[i]`` (k, 3).
+
+    ``angles_rad`` is ``(k, ...)``: one plane of angles per axis. ``R = R(axes[0], a0) @ R(axes[1], a1)
+    @ ...`` -- BVH channel order, with the axes already expressed in the target frame. Zero axis
+    components are skipped, so coordinate axes (the usual case) cost a few multiplies per element.
+    A component that is exactly zero for every element is ``None``.
     """
     axes = np.asarray(axes, dtype=np.float64)
     half = 0.5 * np.asarray(angles_rad, dtype=np.float64)
     cos, sin = np.cos(half), np.sin(half)
     q = None
     for i, axis in enumerate(axes):
-        factor = [cos[..., i]] + [sin[..., i] * a if a != 0.0 else None for a in axis]
-        q = factor if q is None else _quat_mul_planes(q, factor)
+        factor = [cos[i]] + [sin[i] * a if a != 0.0 else None for a in axis]
+        q = factor if q is None else quat_mul_planes(q, factor)
+    return q
+
+
+def quat_from_intrinsic_axes(angles_rad: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """Quaternions (..., 4) of intrinsic rotations by ``angles_rad[..., i]`` about unit ``axes[i]`` (k, 3).
+
+    :func:`quat_planes_from_intrinsic_axes` with the angle axis last and the components stacked.
+    """
+    q = quat_planes_from_intrinsic_axes(np.moveaxis(np.asarray(angles_rad, dtype=np.float64), -1, 0), axes)
     return np.stack([np.zeros_like(q[0]) if c is None else c for c in q], axis=-1)

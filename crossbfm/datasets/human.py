@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from crossbfm.datasets.timeline import ClipTimeline
-from crossbfm.rotations import quat_mul, quat_rotate
+from crossbfm.rotations import quat_mul_planes, quat_rotate_planes
 
 
 @dataclass(frozen=True, eq=False)
@@ -194,6 +194,11 @@ def forward_kinematics(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Global joint poses from a root trajectory and local joint rotations.
 
+    One pass over joints (parents first), each joint a whole-clip step on component planes
+    (:func:`crossbfm.rotations.quat_mul_planes`): every operation works on contiguous ``(T,)`` rows.
+    Pass ``local_quat`` as a transposed view of a ``(4, J, T)`` array (``np.transpose(planes)``)
+    and it is read without a copy; any other layout is copied once.
+
     Args:
         skeleton: The tree (offsets in Z-up metres).
         root_pos_w: ``(T, 3)`` root position [m].
@@ -203,24 +208,23 @@ def forward_kinematics(
             ``skeleton.offsets_m`` (BVH joints that carry their own position channels).
 
     Returns:
-        ``joint_pos_w (T, J, 3)`` and ``joint_quat_w (T, J, 4)``.
+        ``joint_pos_w (T, J, 3)`` and ``joint_quat_w (T, J, 4)``, C-contiguous.
     """
     num_frames, num_joints = local_quat.shape[:2]
-    # joint-major layout internally: every per-joint slice is contiguous
-    local_jt = np.ascontiguousarray(np.swapaxes(local_quat, 0, 1))  # (J, T, 4); free if already joint-major
-    pos_jt = np.empty((num_joints, num_frames, 3))
-    quat_jt = np.empty((num_joints, num_frames, 4))
-    pos_jt[0] = root_pos_w
-    quat_jt[0] = local_jt[0]
+    local = np.ascontiguousarray(np.transpose(local_quat))  # (4, J, T) planes; free for a transposed (4, J, T)
+    pos = np.empty((3, num_joints, num_frames))
+    quat = np.empty((4, num_joints, num_frames))
+    pos[:, 0] = np.transpose(root_pos_w)
+    quat[:, 0] = local[:, 0]
+    offsets = skeleton.offsets_m.tolist() if joint_offsets_m is None else np.transpose(joint_offsets_m)  # (3, J, T)
     for j in range(1, num_joints):
         p = skeleton.parents[j]
-        if joint_offsets_m is None:
-            offset = np.broadcast_to(skeleton.offsets_m[j], (num_frames, 3))
-        else:
-            offset = joint_offsets_m[:, j]
-        pos_jt[j] = pos_jt[p] + quat_rotate(quat_jt[p], offset)
-        quat_jt[j] = quat_mul(quat_jt[p], local_jt[j])
-    return np.swapaxes(pos_jt, 0, 1), np.swapaxes(quat_jt, 0, 1)  # (T, J, .) views of joint-major arrays
+        offset = [offsets[j][i] for i in range(3)] if joint_offsets_m is None else list(offsets[:, j])
+        rotated = quat_rotate_planes(list(quat[:, p]), offset)
+        for i in range(3):
+            np.add(pos[i, p], rotated[i], out=pos[i, j])
+        quat_mul_planes(list(quat[:, p]), list(local[:, j]), out=list(quat[:, j]))
+    return np.ascontiguousarray(np.transpose(pos)), np.ascontiguousarray(np.transpose(quat))
 
 
 def facing_yaw_rad(motion: HumanMotion, left: str = "LeftUpLeg", right: str = "RightUpLeg") -> np.ndarray:
