@@ -8,19 +8,17 @@
 * :func:`bvh_to_motion` converts to the project's world frame: Z-up, right-handed, metres, global
   rotations as ``wxyz`` quaternions. A Y-up source (LAFAN1) goes through the proper rotation
   ``(x, y, z) -> (x, -z, y)``; ``length_scale_m`` turns file units into metres (0.01 for cm).
-* The motion section is parsed in one pass by numpy's C tokenizer (``loadtxt``), which also
-  checks that every line has the same number of values; the quaternion conversion and FK are
-  vectorised over frames (``benchmarks/ingest.py``: > 100k frames per CPU second). Only when
-  something is wrong does a slow pass find the first bad line.
+* The motion section is tokenized with numpy and converted by Arrow's string-to-float cast (the
+  same bits as ``float()``), with no Python work per frame; the quaternion conversion and FK run
+  on whole-clip component planes (``benchmarks/ingest.py``). Only when something is wrong does a
+  slow pass find the first bad line.
 
 Every problem raises :class:`crossbfm.errors.InputError` naming ``file:line``.
 """
 
 from __future__ import annotations
 
-import io
 import re
-import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -221,18 +219,12 @@ def parse_bvh(data: bytes, source: str = "<bytes>") -> BvhFile:
 def _parse_motion(source: str, data: bytes, first_line: int, num_frames: int, num_channels: int) -> np.ndarray:
     """``(T, C)`` values of the motion lines; ``first_line`` is the file line of ``data[0]``.
 
-    Fast path: numpy's C tokenizer (``loadtxt``). Anything unexpected goes to :func:`_diagnose`,
-    which finds the first bad line.
+    Fast path: :func:`_motion_table`. Anything unexpected goes to :func:`_diagnose`, which finds
+    the first bad line.
     """
     if num_channels == 0:
         raise InputError(f"{source}:{first_line}: the hierarchy declares no channels")
-    values = None
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        try:
-            values = np.loadtxt(io.BytesIO(data), dtype=np.float64, comments=None, ndmin=2)
-        except (ValueError, UserWarning):
-            pass
+    values = _motion_table(data, num_channels)
     if values is None or values.shape != (num_frames, num_channels):
         _diagnose(source, data, first_line, num_frames, num_channels)
         raise InputError(
@@ -244,6 +236,43 @@ def _parse_motion(source: str, data: bytes, first_line: int, num_frames: int, nu
         line = first_line + _row_line_offsets(data)[row]
         raise InputError(f"{source}:{line}: frame {row} value {col} is {values[row, col]} (NaN/inf)")
     return values
+
+
+def _motion_table(data: bytes, num_channels: int) -> np.ndarray | None:
+    """``(rows, num_channels)`` numbers of whitespace-separated text, or ``None`` if it is not such a table.
+
+    Tokens are found with numpy (a token starts where a byte above ``' '`` follows one at or below
+    it) and converted by Arrow's string-to-float cast (correctly rounded, like ``float()`` and
+    ``np.loadtxt``: the same bits), with no Python work per value. ``None`` when a control byte
+    other than tab / CR / LF appears, a token is not a number, or a non-blank line does not hold
+    ``num_channels`` values.
+    """
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if not data.strip():
+        return np.empty((0, num_channels))
+    text = np.frombuffer(data, np.uint8)
+    newlines = np.flatnonzero(text == 10)
+    if np.count_nonzero(text < 32) != len(newlines) + np.count_nonzero(text == 13) + np.count_nonzero(text == 9):
+        return None
+    in_token = text > 32
+    starts = np.flatnonzero(in_token[1:] > in_token[:-1]) + 1
+    if in_token[0]:
+        starts = np.concatenate([[0], starts])
+    first_token_of_line = np.searchsorted(starts, newlines)
+    per_line = np.diff(np.concatenate([[0], first_token_of_line, [len(starts)]]))
+    if np.any(per_line[per_line > 0] != num_channels):
+        return None
+    # token k spans starts[k] up to the next token; the trim leaves the number alone
+    spans = pa.Array.from_buffers(
+        pa.large_string(), len(starts), [None, pa.py_buffer(np.append(starts, len(data))), pa.py_buffer(data)]
+    )
+    try:
+        values = pc.cast(pc.ascii_rtrim_whitespace(spans), pa.float64())
+    except pa.ArrowInvalid:
+        return None
+    return values.to_numpy().reshape(-1, num_channels)
 
 
 def _row_line_offsets(data: bytes) -> np.ndarray:
