@@ -323,7 +323,7 @@ def bvh_to_motion(bvh: BvhFile, clip: str, *, length_scale_m: float = 0.01, up_a
         raise InputError(f"{bvh.source}: up_axis must be 'Y' or 'Z', got {up_axis!r}")
     to_world = (YUP_TO_ZUP if up_axis == "Y" else np.eye(3)) * length_scale_m
     num_frames, num_joints = bvh.num_frames, len(bvh.joint_names)
-    local_planes = np.empty((4, num_joints, num_frames))  # wxyz component planes: what FK reads fastest
+    local_planes = np.empty((num_joints, 4, num_frames))  # joint-major wxyz planes: what FK reads fastest
     position_joints = [j for j, names in enumerate(bvh.channels) if set(names) & set(POSITION_CHANNELS)]
     translations = np.repeat(bvh.offsets[None, position_joints], num_frames, axis=0)  # (T, P, 3) file units
     groups: dict[tuple[str, ...], list[int]] = {}
@@ -335,13 +335,13 @@ def bvh_to_motion(bvh: BvhFile, clip: str, *, length_scale_m: float = 0.01, up_a
     values_ct = np.ascontiguousarray(bvh.values.T)  # (C, T): channel rows gather fast
     for rotation_names, joints in groups.items():  # one vectorised Euler conversion per channel order
         if not rotation_names:
-            local_planes[:, joints] = np.array([1.0, 0.0, 0.0, 0.0])[:, None, None]
+            local_planes[joints] = np.array([1.0, 0.0, 0.0, 0.0])[:, None]
             continue
         cols = [[bvh.channel_columns(j)[bvh.channels[j].index(name)] for j in joints] for name in rotation_names]
         angles = np.deg2rad(values_ct[cols])  # (k, J, T): one contiguous plane per rotation channel
         axes_w = np.array([to_world[:, ROTATION_CHANNELS.index(name)] / length_scale_m for name in rotation_names])
         for component, plane in enumerate(quat_planes_from_intrinsic_axes(angles, axes_w)):
-            local_planes[component, joints] = 0.0 if plane is None else plane
+            local_planes[joints, component] = 0.0 if plane is None else plane
     skeleton = Skeleton(bvh.joint_names, bvh.parents, bvh.offsets @ to_world.T)
     translations_w = translations @ to_world.T
     root_pos_w = (
@@ -351,7 +351,7 @@ def bvh_to_motion(bvh: BvhFile, clip: str, *, length_scale_m: float = 0.01, up_a
     if any(j > 0 for j in position_joints):  # per-frame offsets for joints with their own position channels
         joint_offsets_m = np.repeat(skeleton.offsets_m[None], num_frames, axis=0)
         joint_offsets_m[:, position_joints] = translations_w
-    pos_w, quat_w = forward_kinematics(skeleton, root_pos_w, np.transpose(local_planes), joint_offsets_m)
+    pos_w, quat_w = forward_kinematics(skeleton, root_pos_w, np.transpose(local_planes, (2, 0, 1)), joint_offsets_m)
     return HumanMotion(clip=clip, fps=bvh.fps, skeleton=skeleton, joint_pos_w=pos_w, joint_quat_w=quat_w)
 
 

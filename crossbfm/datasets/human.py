@@ -196,8 +196,9 @@ def forward_kinematics(
 
     One pass over joints (parents first), each joint a whole-clip step on component planes
     (:func:`crossbfm.rotations.quat_mul_planes`): every operation works on contiguous ``(T,)`` rows.
-    Pass ``local_quat`` as a transposed view of a ``(4, J, T)`` array (``np.transpose(planes)``)
-    and it is read without a copy; any other layout is copied once.
+    Rotations are held joint-major, ``(J, 4, T)``: pass ``local_quat`` as a view of such an array
+    (``np.transpose(planes, (2, 0, 1))``) and it is read without a copy; any other layout is
+    copied once.
 
     Args:
         skeleton: The tree (offsets in Z-up metres).
@@ -211,20 +212,26 @@ def forward_kinematics(
         ``joint_pos_w (T, J, 3)`` and ``joint_quat_w (T, J, 4)``, C-contiguous.
     """
     num_frames, num_joints = local_quat.shape[:2]
-    local = np.ascontiguousarray(np.transpose(local_quat))  # (4, J, T) planes; free for a transposed (4, J, T)
-    pos = np.empty((3, num_joints, num_frames))
-    quat = np.empty((4, num_joints, num_frames))
-    pos[:, 0] = np.transpose(root_pos_w)
-    quat[:, 0] = local[:, 0]
-    offsets = skeleton.offsets_m.tolist() if joint_offsets_m is None else np.transpose(joint_offsets_m)  # (3, J, T)
+    local = np.ascontiguousarray(np.transpose(local_quat, (1, 2, 0)))  # (J, 4, T)
+    pos = np.empty((num_joints, 3, num_frames))
+    quat = np.empty((num_joints, 4, num_frames))
+    pos[0] = np.transpose(root_pos_w)
+    quat[0] = local[0]
+    if joint_offsets_m is None:
+        offsets = skeleton.offsets_m.tolist()  # (J, 3) scalars
+    else:
+        offsets = np.transpose(joint_offsets_m, (1, 2, 0))  # (J, 3, T) rows
     for j in range(1, num_joints):
         p = skeleton.parents[j]
-        offset = [offsets[j][i] for i in range(3)] if joint_offsets_m is None else list(offsets[:, j])
-        rotated = quat_rotate_planes(list(quat[:, p]), offset)
-        for i in range(3):
-            np.add(pos[i, p], rotated[i], out=pos[i, j])
-        quat_mul_planes(list(quat[:, p]), list(local[:, j]), out=list(quat[:, j]))
-    return np.ascontiguousarray(np.transpose(pos)), np.ascontiguousarray(np.transpose(quat))
+        np.add(pos[p], quat_rotate_planes(list(quat[p]), list(offsets[j])), out=pos[j])
+        quat_mul_planes(list(quat[p]), list(local[j]), out=list(quat[j]))
+    return _frame_major(pos), _frame_major(quat)
+
+
+def _frame_major(planes: np.ndarray) -> np.ndarray:
+    """``(J, k, T)`` joint-major planes as a C-contiguous ``(T, J, k)`` array (one 2-D transpose)."""
+    num_joints, k, num_frames = planes.shape
+    return np.ascontiguousarray(planes.reshape(num_joints * k, num_frames).T).reshape(num_frames, num_joints, k)
 
 
 def facing_yaw_rad(motion: HumanMotion, left: str = "LeftUpLeg", right: str = "RightUpLeg") -> np.ndarray:
