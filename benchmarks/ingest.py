@@ -1,27 +1,37 @@
 """Ingest throughput on real LAFAN1 clips: parse, FK and MCAP write [frames/s], against the ``bvh`` package.
 
-    python benchmarks/ingest.py [--dir ../shared/data/lafan1] [--repeat 3] [--json FILE]
+    python benchmarks/ingest.py [--dir ../shared/data/lafan1] [--repeat 3] [--before REV] [--json FILE]
 
-Every step runs on one core in this process, best of ``--repeat`` runs per clip; rates are given
-per CPU second of this process (the per-core figure, robust to other load on a shared machine)
-and per wall second. The peer is
-the PyPI ``bvh`` package (0.3) doing the same parse: building its tree and turning every frame's
-values into a float array (it does no FK, so the ratio is generous to it). Targets (issue 3):
-parse + FK >= 100k frames/s per core and >= 5x the ``bvh`` package. The machine's load average
-is printed because timings on a shared machine move with it.
+Every step runs on one core in this process, best of ``--repeat`` runs per clip after one warm-up
+unit (lazy imports); rates are given per CPU second of this process (the per-core figure, robust
+to other load on a shared machine) and per wall second. The peer is the PyPI ``bvh`` package
+(0.3) doing the same parse: building its tree and turning every frame's values into a float array
+(it does no FK, so the ratio is generous to it). Targets (issues 3 and 18): parse + FK >= 100k
+frames/s per core and >= 5x the ``bvh`` package; end to end >= 60k. The machine's load average is
+printed because timings on a shared machine move with it.
 
 MCAP write (issue 18: >= 80 % of raw mcap speed, one message per frame) is set against two runs of
 the ``mcap`` package's own ``Writer`` on the same protobuf payload bytes, chunk size and zstd
 compression: one ``add_message`` per frame (the toolkit's write path before issue 18, less its
 encoding), and "raw mcap", the same bytes in messages of one chunk each, the package's byte rate
 once no per-message work is left (compression, CRC and file writes).
+
+End to end is the ingest stage's own clip unit (read, sha256, parse, FK, retargetability check,
+MCAP write). ``--before REV`` also runs the toolkit's steps of git revision ``REV`` (exported to a
+temporary folder, run by this same script in a subprocess, one after the other on this machine)
+and prints before / after side by side, with whether every clip's ``human.mcap`` is byte-identical.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import io
 import json
 import os
+import subprocess
+import sys
+import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -32,6 +42,7 @@ from crossbfm.datasets.bvh import bvh_to_motion, parse_bvh
 from crossbfm.datasets.catalog import ClipInfo
 from crossbfm.datasets.human_mcap import write_human_motion
 from crossbfm.paths import shared_dir
+from crossbfm.stages.ingest import MOTION_FILE, IngestParams, IngestStage
 
 LAFAN1_TOTAL_FRAMES = 496_672
 
@@ -90,15 +101,22 @@ def _mcap_package_write(path: Path, payloads: list[bytes], per_frame: bool) -> N
         writer.finish()
 
 
-def run(folder: Path, repeat: int) -> dict:
+TOOLKIT_STEPS = ("parse", "fk", "mcap_write", "ingest_unit")
+PEER_STEPS = ("mcap_package_per_frame", "mcap_package_raw", "bvh_package_parse")
+
+
+def run(folder: Path, repeat: int, with_peers: bool = True) -> dict:
     files = sorted(folder.glob("*.bvh"))
     if not files:
         raise SystemExit(f"no BVH files in {folder}")
-    steps = ("parse", "fk", "mcap_write", "mcap_package_per_frame", "mcap_package_raw", "bvh_package_parse")
+    steps = TOOLKIT_STEPS + (PEER_STEPS if with_peers else ())
     wall = dict.fromkeys(steps, 0.0)
     cpu = dict.fromkeys(steps, 0.0)
     frames = payload_bytes = 0
+    artifact_sha256 = {}
+    params = IngestParams(source="lafan", lafan_dir=str(folder))
     with tempfile.TemporaryDirectory() as tmp:
+        IngestStage._ingest_clip(params, files[0].stem, files[0], files[0].name, Path(tmp))  # warm-up: lazy imports
         for path in files:
             raw = path.read_bytes()
             timings = {}
@@ -109,14 +127,21 @@ def run(folder: Path, repeat: int) -> dict:
             )
             target = Path(tmp) / "human.mcap"
             *timings["mcap_write"], _ = _best(lambda m=motion, i=info, t=target: write_human_motion(t, m, i), repeat)
-            payloads = _frame_payloads(motion)
-            for step, per_frame in (("mcap_package_per_frame", True), ("mcap_package_raw", False)):
-                *timings[step], _ = _best(
-                    lambda p=payloads, f=per_frame, t=Path(tmp) / "peer.mcap": _mcap_package_write(t, p, f), repeat
-                )
-            payload_bytes += sum(len(p) for p in payloads)
-            *timings["bvh_package_parse"], peer = _best(lambda raw=raw: _bvh_package_parse(raw), repeat)
-            assert np.allclose(peer, parsed.values), path  # both parsed the same numbers
+            unit_dir = Path(tmp) / path.stem
+            unit_dir.mkdir()
+            *timings["ingest_unit"], _ = _best(
+                lambda p=path, d=unit_dir: IngestStage._ingest_clip(params, p.stem, p, p.name, d), repeat
+            )
+            artifact_sha256[path.stem] = hashlib.sha256((unit_dir / MOTION_FILE).read_bytes()).hexdigest()
+            if with_peers:
+                payloads = _frame_payloads(motion)
+                for step, per_frame in (("mcap_package_per_frame", True), ("mcap_package_raw", False)):
+                    *timings[step], _ = _best(
+                        lambda p=payloads, f=per_frame, t=Path(tmp) / "peer.mcap": _mcap_package_write(t, p, f), repeat
+                    )
+                payload_bytes += sum(len(p) for p in payloads)
+                *timings["bvh_package_parse"], peer = _best(lambda raw=raw: _bvh_package_parse(raw), repeat)
+                assert np.allclose(peer, parsed.values), path  # both parsed the same numbers
             for step, (w, c) in timings.items():
                 wall[step] += w
                 cpu[step] += c
@@ -129,10 +154,7 @@ def run(folder: Path, repeat: int) -> dict:
         return out
 
     fps_cpu, fps_wall = rates(cpu), rates(wall)
-    megabytes_per_cpu_s = {
-        k: payload_bytes / 1e6 / cpu[k] for k in ("mcap_write", "mcap_package_per_frame", "mcap_package_raw")
-    }
-    return {
+    result = {
         "clips": len(files),
         "frames": frames,
         "repeat": repeat,
@@ -142,50 +164,87 @@ def run(folder: Path, repeat: int) -> dict:
         "wall_seconds": wall,
         "frames_per_cpu_s": fps_cpu,
         "frames_per_wall_s": fps_wall,
-        "payload_megabytes": payload_bytes / 1e6,
-        "payload_megabytes_per_cpu_s": megabytes_per_cpu_s,
-        "ratio_mcap_write_vs_raw_mcap": fps_cpu["mcap_write"] / fps_cpu["mcap_package_raw"],
-        "ratio_mcap_write_vs_mcap_per_frame": fps_cpu["mcap_write"] / fps_cpu["mcap_package_per_frame"],
-        "ratio_parse_fk_vs_bvh_package": fps_cpu["parse_fk"] / fps_cpu["bvh_package_parse"],
-        "ratio_parse_vs_bvh_package": fps_cpu["parse"] / fps_cpu["bvh_package_parse"],
-        "lafan1_full_parse_fk_mcap_s_on_2_cores": LAFAN1_TOTAL_FRAMES / (2 * fps_cpu["parse_fk_mcap"]),
+        "artifact_sha256": artifact_sha256,
+        "lafan1_full_ingest_s_on_2_cores": LAFAN1_TOTAL_FRAMES / (2 * fps_cpu["ingest_unit"]),
     }
+    if with_peers:
+        result["payload_megabytes"] = payload_bytes / 1e6
+        result["payload_megabytes_per_cpu_s"] = {
+            k: payload_bytes / 1e6 / cpu[k] for k in ("mcap_write", "mcap_package_per_frame", "mcap_package_raw")
+        }
+        result["ratio_mcap_write_vs_raw_mcap"] = fps_cpu["mcap_write"] / fps_cpu["mcap_package_raw"]
+        result["ratio_mcap_write_vs_mcap_per_frame"] = fps_cpu["mcap_write"] / fps_cpu["mcap_package_per_frame"]
+        result["ratio_parse_fk_vs_bvh_package"] = fps_cpu["parse_fk"] / fps_cpu["bvh_package_parse"]
+        result["ratio_parse_vs_bvh_package"] = fps_cpu["parse"] / fps_cpu["bvh_package_parse"]
+    return result
 
 
-def print_table(result: dict) -> None:
+def run_revision(revision: str, folder: Path, repeat: int) -> dict:
+    """This benchmark's toolkit steps on the ``crossbfm`` package of git revision ``revision``."""
+    repo = Path(__file__).resolve().parents[1]
+    archive = subprocess.run(
+        ["git", "-C", str(repo), "archive", "--format=tar", revision, "crossbfm"], capture_output=True, check=False
+    )
+    if archive.returncode != 0:
+        raise SystemExit(f"--before {revision}: git archive failed: {archive.stderr.decode().strip()}")
+    with tempfile.TemporaryDirectory() as tmp:
+        with tarfile.open(fileobj=io.BytesIO(archive.stdout)) as tar:
+            tar.extractall(tmp, filter="data")
+        out = Path(tmp) / "result.json"
+        env = {**os.environ, "PYTHONPATH": tmp}
+        command = [sys.executable, __file__, "--dir", str(folder), "--repeat", str(repeat), "--json", str(out)]
+        subprocess.run(command + ["--toolkit-only"], env=env, check=True, stdout=subprocess.DEVNULL)
+        return json.loads(out.read_text())
+
+
+def print_table(result: dict, before: dict | None = None) -> None:
     from rich.console import Console
     from rich.table import Table
 
     fps, fps_wall = result["frames_per_cpu_s"], result["frames_per_wall_s"]
     peer = fps["bvh_package_parse"]
-    table = Table(
-        title=f"ingest on {result['clips']} LAFAN1 clips, {result['frames']} frames, one core "
-        f"(load avg {result['load_average_1min']:.1f} on {result['cpu_count']} cpus)"
+    title = (
+        f"ingest on {result['clips']} LAFAN1 clips, {result['frames']} frames, one core, best of {result['repeat']} "
+        f"(load avg {result['load_average_1min']:.1f} on {result['cpu_count']} cpus"
     )
-    for column in ("step", "frames / CPU s", "vs bvh package", "frames / wall s"):
+    title += f"; before: {before['load_average_1min']:.1f})" if before else ")"
+    table = Table(title=title)
+    columns = ["step", "frames / CPU s", "vs bvh package", "frames / wall s"]
+    if before:
+        columns[1:1] = ["before, frames / CPU s", "after / before"]
+    for column in columns:
         table.add_column(column, justify="right" if column != "step" else "left")
     rows = [
         ("crossbfm parse", "parse"),
         ("crossbfm FK (Euler -> quats, Z-up world)", "fk"),
         ("crossbfm parse + FK", "parse_fk"),
         ("crossbfm MCAP write (one message per frame)", "mcap_write"),
-        ("mcap Writer, add_message per frame (before)", "mcap_package_per_frame"),
+        ("mcap Writer, add_message per frame (peer)", "mcap_package_per_frame"),
         ("mcap Writer, raw: one message per chunk (peer)", "mcap_package_raw"),
         ("crossbfm parse + FK + MCAP", "parse_fk_mcap"),
+        ("crossbfm ingest unit (read, sha256, parse, FK, MCAP)", "ingest_unit"),
         ("bvh 0.3 parse (peer)", "bvh_package_parse"),
     ]
     for name, key in rows:
-        table.add_row(name, f"{fps[key]:,.0f}", f"{fps[key] / peer:.1f}x", f"{fps_wall[key]:,.0f}")
-    Console().print(table)
+        cells = [f"{fps[key]:,.0f}", f"{fps[key] / peer:.1f}x", f"{fps_wall[key]:,.0f}"]
+        if before:
+            old = before["frames_per_cpu_s"].get(key)
+            cells[0:0] = [f"{old:,.0f}", f"{fps[key] / old:.2f}x"] if old else ["", ""]
+        table.add_row(name, *cells)
+    console = Console(width=150)
+    console.print(table)
     mb = result["payload_megabytes_per_cpu_s"]
-    Console().print(
+    console.print(
         f"MCAP payload MB/CPU s: crossbfm {mb['mcap_write']:.0f}, mcap per frame {mb['mcap_package_per_frame']:.0f}, "
         f"raw mcap {mb['mcap_package_raw']:.0f}; crossbfm / raw = {result['ratio_mcap_write_vs_raw_mcap']:.2f} "
         f"(target >= 0.8), crossbfm / per frame = {result['ratio_mcap_write_vs_mcap_per_frame']:.2f}"
     )
-    Console().print(
-        f"full LAFAN1 ({LAFAN1_TOTAL_FRAMES:,} frames) parse + FK + MCAP on 2 cores: "
-        f"~{result['lafan1_full_parse_fk_mcap_s_on_2_cores']:.1f} s"
+    if before:
+        same = sum(result["artifact_sha256"][c] == h for c, h in before["artifact_sha256"].items())
+        console.print(f"human.mcap byte-identical before / after: {same} of {len(before['artifact_sha256'])} clips")
+    console.print(
+        f"full LAFAN1 ({LAFAN1_TOTAL_FRAMES:,} frames) ingest units on 2 cores: "
+        f"~{result['lafan1_full_ingest_s_on_2_cores']:.1f} s"
     )
 
 
@@ -193,10 +252,18 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dir", type=Path, default=shared_dir() / "data" / "lafan1")
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--before", metavar="REV", help="also run the toolkit steps of this git revision")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
+    parser.add_argument("--toolkit-only", action="store_true", help=argparse.SUPPRESS)  # the --before subprocess
     args = parser.parse_args()
-    result = run(args.dir, args.repeat)
-    print_table(result)
+    if args.toolkit_only:
+        result = run(args.dir, args.repeat, with_peers=False)
+    else:
+        before = run_revision(args.before, args.dir, args.repeat) if args.before else None
+        result = run(args.dir, args.repeat)
+        print_table(result, before)
+        if before:
+            result["before"] = {"revision": args.before, **before}
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
 
