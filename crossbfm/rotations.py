@@ -184,7 +184,6 @@ def matrix_to_rotvec(m: np.ndarray) -> np.ndarray:
     return skew * scale
 
 
-
 # Component planes: a quaternion array held as its w, x, y, z arrays (each ``(...)``, often one
 # contiguous ``(T,)`` row per joint) rather than one ``(..., 4)`` array. Whole-clip kinematics run on
 # planes: every operation reads and writes contiguous memory, with no stacking. The arithmetic is

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import math
 from pathlib import Path
 
@@ -40,8 +41,8 @@ def _q_apply(q, v):
     return np.array(p[1:])
 
 
-def _reference_positions(text: str, frames: list[int]) -> np.ndarray:
-    """Y-up file-unit joint positions of the given frames, from first principles."""
+def _reference_poses(text: str, frames: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Y-up file-unit joint positions and global ``wxyz`` rotations of the given frames, from first principles."""
     lines = text.splitlines()
     joints, stack, i = [], [], 0
     while not lines[i].strip().startswith("MOTION"):
@@ -59,7 +60,7 @@ def _reference_positions(text: str, frames: list[int]) -> np.ndarray:
             stack.pop()
         i += 1
     rows = [line for line in lines[i + 3 :] if line.strip()]
-    out = []
+    out, out_rot = [], []
     for f in frames:
         values = [float(v) for v in rows[f].split()]
         pos, rot, k = [], [], 0
@@ -80,7 +81,8 @@ def _reference_positions(text: str, frames: list[int]) -> np.ndarray:
                 pos.append(pos[p] + _q_apply(rot[p], translation))
                 rot.append(_q_mul(rot[p], q))
         out.append(pos)
-    return np.array(out)
+        out_rot.append(rot)
+    return np.array(out), np.array(out_rot)
 
 
 @pytest.fixture(scope="module", params=REAL_CLIPS)
@@ -90,11 +92,35 @@ def real_clip(request, lafan_dir: Path):
 
 
 def test_real_clip_fk_matches_independent_chain(real_clip):
+    """Every joint's world position and rotation agree with the plain-Python chain to float precision."""
     path, motion = real_clip
     frames = list(range(0, motion.num_frames, max(1, motion.num_frames // 40)))
-    expected_yup_cm = _reference_positions(path.read_text(), frames)
+    expected_yup_cm, expected_rot_yup = _reference_poses(path.read_text(), frames)
     expected_w = expected_yup_cm @ YUP_TO_ZUP.T * 0.01
-    assert np.abs(motion.joint_pos_w[frames] - expected_w).max() < 1e-6
+    assert np.abs(motion.joint_pos_w[frames] - expected_w).max() < 1e-12  # metres, hips up to ~10 m away
+    # Y-up -> Z-up conjugates a rotation by (x, y, z) -> (x, -z, y): the vector part maps the same way
+    w, x, y, z = np.moveaxis(expected_rot_yup, -1, 0)
+    expected_quat_w = np.stack([w, x, -z, y], axis=-1)
+    assert np.abs(motion.joint_quat_w[frames] - expected_quat_w).max() < 1e-14
+
+
+def test_real_clip_values_are_the_bits_of_loadtxt(real_clip):
+    """The motion values are exactly the correctly rounded decimals (numpy's loadtxt / float())."""
+    path, _ = real_clip
+    raw = path.read_bytes()
+    header_end = raw.index(b"\n", raw.index(b"Frame Time:")) + 1
+    expected = np.loadtxt(io.BytesIO(raw[header_end:]), dtype=np.float64, comments=None, ndmin=2)
+    assert parse_bvh(raw, path.name).values.tobytes() == expected.tobytes()  # -0.0 included
+
+
+def test_motion_lines_any_whitespace_and_number_forms():
+    """Blank lines, tabs, indentation, no final newline and every float() form parse as float() does."""
+    numbers = ["0", "-0.000000", "+1.5", ".25", "7.", "1e-3", "-2.5E+2", "12345678901234567", "0.1"]
+    rows = [numbers[:6] + numbers[6:] * 2, numbers[::-1] + numbers[:3]]
+    text = "\n\t " + " \t ".join(rows[0]) + "  \r\n\r\n\n   " + "\t".join(rows[1])
+    data = GOOD.replace(b"0 1 2 3 4 5 6 7 8 9 10 11\n0 1 2 3 4 5 6 7 8 9 10 11\n", text.encode())
+    values = parse_bvh(data, "forms.bvh").values
+    assert values.tobytes() == np.array([[float(v) for v in row] for row in rows]).tobytes()
 
 
 def test_real_clip_geometry(real_clip):
@@ -154,7 +180,7 @@ def test_any_channel_order_and_position_channels(root: str, child: str):
     rows = "\r\n".join(" ".join(f"{v:.4f}" for v in rng.uniform(-90, 90, count)) for _ in range(2)) + "\r\n"
     text = _tiny_bvh(root, child, rows)
     motion = bvh_to_motion(parse_bvh(text, "tiny.bvh"), "tiny", length_scale_m=1.0, up_axis="Z")
-    expected = _reference_positions(text.decode(), [0, 1])
+    expected, _ = _reference_poses(text.decode(), [0, 1])
     assert np.abs(motion.joint_pos_w - expected).max() < 1e-9
     assert motion.fps == 50.0
 
@@ -184,6 +210,7 @@ GOOD = _tiny_bvh(
         (GOOD.replace(b"Frame Time: 0.02", b"Frame Time: -1"), r"bad\.bvh:23: Frame Time must be a positive number"),
         (GOOD.replace(b"Frame Time: 0.02", b"Frame Time: abc"), r"bad\.bvh:23: Frame Time"),
         (GOOD.replace(b"8 9 10 11\n", b"8 x9 10 11\n", 1), r"bad\.bvh:24: not a number: 'x9'"),
+        (GOOD.replace(b"8 9 10 11\n", b"8 9\x00 10 11\n", 1), r"bad\.bvh:24: not a number: '9\\x00'"),
         (GOOD.replace(b"CHANNELS 3 Zrotation", b"CHANNELS 3 Wrotation"), r"bad\.bvh:9: unknown channel 'Wrotation'"),
         (GOOD.replace(b"OFFSET 0 10 0", b"OFFSET 0 ten 0"), r"bad\.bvh:8: OFFSET needs 3 numbers"),
         (GOOD.replace(b"JOINT Head", b"JOINT Chest"), r"bad\.bvh:10: duplicate joint name 'Chest'"),

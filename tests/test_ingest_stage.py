@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from pathlib import Path
@@ -15,6 +16,8 @@ from crossbfm.datasets.human_mcap import read_clip_info, read_human_motion
 from crossbfm.errors import ConfigError, InputError
 from crossbfm.pipeline.stage import StageContext, UnitRecord
 from crossbfm.stages.ingest import CATALOG_FILE, MOTION_FILE, IngestParams, IngestStage
+
+WALK4_HUMAN_MCAP_SHA256 = "3caac0efb87569653cd874a863e84c347b3a71b08f7cc6d57c95087b291964bf"
 
 
 def _run_stage(params: IngestParams, workspace: Path) -> tuple[StageContext, dict[str, UnitRecord], Path, dict]:
@@ -92,6 +95,9 @@ def test_lafan_source_real_clip_and_time_range(tmp_path: Path, lafan_dir: Path):
     assert np.allclose(window.timestamps_s, np.arange(300, 360) / 30.0)
     with pytest.raises(InputError, match="no frames"):
         read_human_motion(path, start_s=1000.0, end_s=1001.0)
+    # the artifact's bytes as the toolkit wrote them before the issue-18 parser and FK (np.loadtxt,
+    # stacked quaternions): those changes kept every bit (numpy 2.3 on x86-64)
+    assert hashlib.sha256(path.read_bytes()).hexdigest() == WALK4_HUMAN_MCAP_SHA256
 
 
 def _bad_folder(tmp_path: Path, lafan_dir: Path) -> Path:
