@@ -241,30 +241,26 @@ def _parse_motion(source: str, data: bytes, first_line: int, num_frames: int, nu
 def _motion_table(data: bytes, num_channels: int) -> np.ndarray | None:
     """``(rows, num_channels)`` numbers of whitespace-separated text, or ``None`` if it is not such a table.
 
-    Tokens are found with numpy (a token starts where a byte above ``' '`` follows one at or below
-    it) and converted by Arrow's string-to-float cast (correctly rounded, like ``float()`` and
-    ``np.loadtxt``: the same bits), with no Python work per value. ``None`` when a control byte
-    other than tab / CR / LF appears, a token is not a number, or a non-blank line does not hold
-    ``num_channels`` values.
+    Tokens are found with numpy: one starts where a byte above ``' '`` follows one at or below it.
+    Token ``k`` is handed to Arrow as the bytes from its start to the next token's, trailing ASCII
+    whitespace trimmed, and Arrow's string-to-float cast converts all of them (correctly rounded,
+    like ``float()`` and ``np.loadtxt``: the same bits) with no Python work per value. Any other
+    byte -- a control byte, a letter -- stays in some token and fails the cast. ``None`` when a
+    token is not a number or a non-blank line does not hold ``num_channels`` values.
     """
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    if not data.strip():
-        return np.empty((0, num_channels))
     text = np.frombuffer(data, np.uint8)
-    newlines = np.flatnonzero(text == 10)
-    if np.count_nonzero(text < 32) != len(newlines) + np.count_nonzero(text == 13) + np.count_nonzero(text == 9):
-        return None
     in_token = text > 32
     starts = np.flatnonzero(in_token[1:] > in_token[:-1]) + 1
-    if in_token[0]:
+    if len(text) and in_token[0]:
         starts = np.concatenate([[0], starts])
-    first_token_of_line = np.searchsorted(starts, newlines)
-    per_line = np.diff(np.concatenate([[0], first_token_of_line, [len(starts)]]))
+    if len(starts) == 0 or data[: starts[0]].strip():  # nothing, or stray bytes before the first token
+        return None
+    per_line = np.diff(np.concatenate([[0], np.searchsorted(starts, np.flatnonzero(text == 10)), [len(starts)]]))
     if np.any(per_line[per_line > 0] != num_channels):
         return None
-    # token k spans starts[k] up to the next token; the trim leaves the number alone
     spans = pa.Array.from_buffers(
         pa.large_string(), len(starts), [None, pa.py_buffer(np.append(starts, len(data))), pa.py_buffer(data)]
     )
@@ -338,7 +334,9 @@ def bvh_to_motion(bvh: BvhFile, clip: str, *, length_scale_m: float = 0.01, up_a
             local_planes[joints] = np.array([1.0, 0.0, 0.0, 0.0])[:, None]
             continue
         cols = [[bvh.channel_columns(j)[bvh.channels[j].index(name)] for j in joints] for name in rotation_names]
-        angles = np.deg2rad(values_ct[cols])  # (k, J, T): one contiguous plane per rotation channel
+        # (k, J, T) radians, one contiguous plane per rotation channel; the product np.deg2rad computes
+        # (same bits), without its slower loop
+        angles = values_ct[cols] * (np.pi / 180.0)
         axes_w = np.array([to_world[:, ROTATION_CHANNELS.index(name)] / length_scale_m for name in rotation_names])
         for component, plane in enumerate(quat_planes_from_intrinsic_axes(angles, axes_w)):
             local_planes[joints, component] = 0.0 if plane is None else plane
