@@ -39,6 +39,9 @@ def test_planes_are_the_bits_of_the_stacked_products():
     angles = rng.uniform(-np.pi, np.pi, size=(3, 5, 301))
     planes = quat_planes_from_intrinsic_axes(angles, axes)
     half = 0.5 * angles
-    factors = [np.stack([np.cos(h), *(np.sin(h)[..., None] * a).transpose(2, 0, 1)], -1) for h, a in zip(half, axes)]
+    factors = [
+        np.stack([np.cos(h), *(np.sin(h)[..., None] * a).transpose(2, 0, 1)], -1)
+        for h, a in zip(half, axes, strict=True)
+    ]
     expected = quat_mul(quat_mul(factors[0], factors[1]), factors[2])
     assert np.allclose(np.stack(planes, -1), expected, atol=1e-15)
