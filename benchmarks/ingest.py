@@ -105,10 +105,15 @@ TOOLKIT_STEPS = ("parse", "fk", "mcap_write", "ingest_unit")
 PEER_STEPS = ("mcap_package_per_frame", "mcap_package_raw", "bvh_package_parse")
 
 
-def run(folder: Path, repeat: int, with_peers: bool = True) -> dict:
+def _clip_files(folder: Path) -> list[Path]:
     files = sorted(folder.glob("*.bvh"))
     if not files:
-        raise SystemExit(f"no BVH files in {folder}")
+        raise SystemExit(f"no BVH files in {folder} (set CROSSBFM_SHARED or pass --dir)")
+    return files
+
+
+def run(folder: Path, repeat: int, with_peers: bool = True) -> dict:
+    files = _clip_files(folder)
     steps = TOOLKIT_STEPS + (PEER_STEPS if with_peers else ())
     wall = dict.fromkeys(steps, 0.0)
     cpu = dict.fromkeys(steps, 0.0)
@@ -259,6 +264,7 @@ def main() -> None:
     if args.toolkit_only:
         result = run(args.dir, args.repeat, with_peers=False)
     else:
+        _clip_files(args.dir)
         before = run_revision(args.before, args.dir, args.repeat) if args.before else None
         result = run(args.dir, args.repeat)
         print_table(result, before)
