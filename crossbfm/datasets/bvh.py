@@ -8,19 +8,17 @@
 * :func:`bvh_to_motion` converts to the project's world frame: Z-up, right-handed, metres, global
   rotations as ``wxyz`` quaternions. A Y-up source (LAFAN1) goes through the proper rotation
   ``(x, y, z) -> (x, -z, y)``; ``length_scale_m`` turns file units into metres (0.01 for cm).
-* The motion section is parsed in one pass by numpy's C tokenizer (``loadtxt``), which also
-  checks that every line has the same number of values; the quaternion conversion and FK are
-  vectorised over frames (``benchmarks/ingest.py``: > 100k frames per CPU second). Only when
-  something is wrong does a slow pass find the first bad line.
+* The motion section is tokenized with numpy and converted by Arrow's string-to-float cast (the
+  same bits as ``float()``), with no Python work per frame; the quaternion conversion and FK run
+  on whole-clip component planes (``benchmarks/ingest.py``). Only when something is wrong does a
+  slow pass find the first bad line.
 
 Every problem raises :class:`crossbfm.errors.InputError` naming ``file:line``.
 """
 
 from __future__ import annotations
 
-import io
 import re
-import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +27,7 @@ import numpy as np
 
 from crossbfm.datasets.human import HumanMotion, Skeleton, forward_kinematics
 from crossbfm.errors import InputError
-from crossbfm.rotations import quat_from_intrinsic_axes
+from crossbfm.rotations import quat_planes_from_intrinsic_axes
 
 POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
 ROTATION_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
@@ -221,18 +219,12 @@ def parse_bvh(data: bytes, source: str = "<bytes>") -> BvhFile:
 def _parse_motion(source: str, data: bytes, first_line: int, num_frames: int, num_channels: int) -> np.ndarray:
     """``(T, C)`` values of the motion lines; ``first_line`` is the file line of ``data[0]``.
 
-    Fast path: numpy's C tokenizer (``loadtxt``). Anything unexpected goes to :func:`_diagnose`,
-    which finds the first bad line.
+    Fast path: :func:`_motion_table`. Anything unexpected goes to :func:`_diagnose`, which finds
+    the first bad line.
     """
     if num_channels == 0:
         raise InputError(f"{source}:{first_line}: the hierarchy declares no channels")
-    values = None
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        try:
-            values = np.loadtxt(io.BytesIO(data), dtype=np.float64, comments=None, ndmin=2)
-        except (ValueError, UserWarning):
-            pass
+    values = _motion_table(data, num_channels)
     if values is None or values.shape != (num_frames, num_channels):
         _diagnose(source, data, first_line, num_frames, num_channels)
         raise InputError(
@@ -244,6 +236,39 @@ def _parse_motion(source: str, data: bytes, first_line: int, num_frames: int, nu
         line = first_line + _row_line_offsets(data)[row]
         raise InputError(f"{source}:{line}: frame {row} value {col} is {values[row, col]} (NaN/inf)")
     return values
+
+
+def _motion_table(data: bytes, num_channels: int) -> np.ndarray | None:
+    """``(rows, num_channels)`` numbers of whitespace-separated text, or ``None`` if it is not such a table.
+
+    Tokens are found with numpy: one starts where a byte above ``' '`` follows one at or below it.
+    Token ``k`` is handed to Arrow as the bytes from its start to the next token's, trailing ASCII
+    whitespace trimmed, and Arrow's string-to-float cast converts all of them (correctly rounded,
+    like ``float()`` and ``np.loadtxt``: the same bits) with no Python work per value. Any other
+    byte -- a control byte, a letter -- stays in some token and fails the cast. ``None`` when a
+    token is not a number or a non-blank line does not hold ``num_channels`` values.
+    """
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    text = np.frombuffer(data, np.uint8)
+    in_token = text > 32
+    starts = np.flatnonzero(in_token[1:] > in_token[:-1]) + 1
+    if len(text) and in_token[0]:
+        starts = np.concatenate([[0], starts])
+    if len(starts) == 0 or data[: starts[0]].strip():  # nothing, or stray bytes before the first token
+        return None
+    per_line = np.diff(np.concatenate([[0], np.searchsorted(starts, np.flatnonzero(text == 10)), [len(starts)]]))
+    if np.any(per_line[per_line > 0] != num_channels):
+        return None
+    spans = pa.Array.from_buffers(
+        pa.large_string(), len(starts), [None, pa.py_buffer(np.append(starts, len(data))), pa.py_buffer(data)]
+    )
+    try:
+        values = pc.cast(pc.ascii_rtrim_whitespace(spans), pa.float64())
+    except pa.ArrowInvalid:
+        return None
+    return values.to_numpy().reshape(-1, num_channels)
 
 
 def _row_line_offsets(data: bytes) -> np.ndarray:
@@ -294,7 +319,7 @@ def bvh_to_motion(bvh: BvhFile, clip: str, *, length_scale_m: float = 0.01, up_a
         raise InputError(f"{bvh.source}: up_axis must be 'Y' or 'Z', got {up_axis!r}")
     to_world = (YUP_TO_ZUP if up_axis == "Y" else np.eye(3)) * length_scale_m
     num_frames, num_joints = bvh.num_frames, len(bvh.joint_names)
-    local_quat_jt = np.empty((num_joints, num_frames, 4))  # joint-major: what FK reads fastest
+    local_planes = np.empty((num_joints, 4, num_frames))  # joint-major wxyz planes: what FK reads fastest
     position_joints = [j for j, names in enumerate(bvh.channels) if set(names) & set(POSITION_CHANNELS)]
     translations = np.repeat(bvh.offsets[None, position_joints], num_frames, axis=0)  # (T, P, 3) file units
     groups: dict[tuple[str, ...], list[int]] = {}
@@ -306,12 +331,15 @@ def bvh_to_motion(bvh: BvhFile, clip: str, *, length_scale_m: float = 0.01, up_a
     values_ct = np.ascontiguousarray(bvh.values.T)  # (C, T): channel rows gather fast
     for rotation_names, joints in groups.items():  # one vectorised Euler conversion per channel order
         if not rotation_names:
-            local_quat_jt[joints] = (1.0, 0.0, 0.0, 0.0)
+            local_planes[joints] = np.array([1.0, 0.0, 0.0, 0.0])[:, None]
             continue
-        cols = [[bvh.channel_columns(j)[bvh.channels[j].index(name)] for name in rotation_names] for j in joints]
-        angles = np.deg2rad(values_ct[cols])  # (J, k, T), so that each angle plane is contiguous
+        cols = [[bvh.channel_columns(j)[bvh.channels[j].index(name)] for j in joints] for name in rotation_names]
+        # (k, J, T) radians, one contiguous plane per rotation channel; the product np.deg2rad computes
+        # (same bits), without its slower loop
+        angles = values_ct[cols] * (np.pi / 180.0)
         axes_w = np.array([to_world[:, ROTATION_CHANNELS.index(name)] / length_scale_m for name in rotation_names])
-        local_quat_jt[joints] = quat_from_intrinsic_axes(np.moveaxis(angles, 1, 2), axes_w)
+        for component, plane in enumerate(quat_planes_from_intrinsic_axes(angles, axes_w)):
+            local_planes[joints, component] = 0.0 if plane is None else plane
     skeleton = Skeleton(bvh.joint_names, bvh.parents, bvh.offsets @ to_world.T)
     translations_w = translations @ to_world.T
     root_pos_w = (
@@ -321,7 +349,7 @@ def bvh_to_motion(bvh: BvhFile, clip: str, *, length_scale_m: float = 0.01, up_a
     if any(j > 0 for j in position_joints):  # per-frame offsets for joints with their own position channels
         joint_offsets_m = np.repeat(skeleton.offsets_m[None], num_frames, axis=0)
         joint_offsets_m[:, position_joints] = translations_w
-    pos_w, quat_w = forward_kinematics(skeleton, root_pos_w, np.swapaxes(local_quat_jt, 0, 1), joint_offsets_m)
+    pos_w, quat_w = forward_kinematics(skeleton, root_pos_w, np.transpose(local_planes, (2, 0, 1)), joint_offsets_m)
     return HumanMotion(clip=clip, fps=bvh.fps, skeleton=skeleton, joint_pos_w=pos_w, joint_quat_w=quat_w)
 
 
