@@ -124,6 +124,30 @@ def follow_foot_clearance(
     return pos_w
 
 
+def swing_lift_m(foot_contact: np.ndarray, lift_m: float, ramp_frames: int) -> np.ndarray:
+    """``(T, 2)`` least sole clearance [m] of each foot: 0 on the human's contact frames of that
+    foot, rising as a smoothstep of the distance to its nearest contact frame to ``lift_m`` at
+    ``ramp_frames`` frames away (no jump, no vertical speed at lift-off and touchdown); ``lift_m``
+    throughout for a foot that never touches.
+
+    Args:
+        foot_contact: ``(T, 2)`` left/right human foot in contact.
+    """
+    num_frames = len(foot_contact)
+    frames = np.arange(num_frames)
+    lift = np.full((num_frames, 2), lift_m)
+    for side in range(2):
+        contacts = np.flatnonzero(foot_contact[:, side])
+        if not contacts.size:
+            continue
+        after = np.clip(np.searchsorted(contacts, frames), 0, contacts.size - 1)
+        before = np.clip(after - 1, 0, contacts.size - 1)
+        distance = np.minimum(np.abs(contacts[after] - frames), np.abs(frames - contacts[before]))
+        ramp = np.minimum(1.0, distance / max(ramp_frames, 1))
+        lift[:, side] = lift_m * ramp**2 * (3.0 - 2.0 * ramp)
+    return lift
+
+
 def _yaw_rad(rot: np.ndarray, forward_b: np.ndarray) -> float:
     forward_w = rot @ forward_b
     return float(np.arctan2(forward_w[1], forward_w[0]))

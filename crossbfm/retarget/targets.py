@@ -61,12 +61,16 @@ class TargetSettings:
         foot_clearance: Foot soles at the human feet's (scaled) height above the floor.
         stance_foot_lock: Hold a stance foot's contact point (horizontal) and yaw from touchdown.
         lock_release_s: After lift-off the lock's correction fades to zero over this time [s].
+        swing_clearance_m: With ``foot_clearance``, a foot the human has not planted keeps its sole
+            at least this high [m] (0: off), reached ``swing_ramp_s`` [s] from a contact frame.
     """
 
     bone_scales: Literal["per_bone", "per_limb"] = "per_bone"
     foot_clearance: bool = True
     stance_foot_lock: bool = True
     lock_release_s: float = 0.2
+    swing_clearance_m: float = 0.03
+    swing_ramp_s: float = 0.13
 
 
 @dataclass(frozen=True)
@@ -276,7 +280,7 @@ def build_ik_targets(
     import mujoco
 
     from crossbfm.retarget.hands import hand_rotation_targets_w
-    from crossbfm.retarget.stance import follow_foot_clearance, lock_stance_feet
+    from crossbfm.retarget.stance import follow_foot_clearance, lock_stance_feet, swing_lift_m
 
     settings = settings or TargetSettings()
     scales = compute_scales(human, robot, settings.bone_scales)
@@ -298,7 +302,11 @@ def build_ik_targets(
     for k, hand_rot_w in hand_rotation_targets_w(human, robot).items():
         rot_w[:, k] = hand_rot_w
     if settings.foot_clearance:
-        pos_w = follow_foot_clearance(robot, pos_w, rot_w, scales.leg * human_foot_clearance_m(human, ground))
+        clearance_m = scales.leg * human_foot_clearance_m(human, ground)
+        if settings.swing_clearance_m > 0:
+            ramp_frames = max(1, round(settings.swing_ramp_s * human.fps))
+            clearance_m = np.maximum(clearance_m, swing_lift_m(ground.foot_contact, settings.swing_clearance_m, ramp_frames))
+        pos_w = follow_foot_clearance(robot, pos_w, rot_w, clearance_m)
     if settings.stance_foot_lock:
         release_frames = max(1, round(settings.lock_release_s * human.fps))
         pos_w, rot_w = lock_stance_feet(robot, pos_w, rot_w, ground.foot_contact, release_frames)
