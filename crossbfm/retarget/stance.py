@@ -30,6 +30,7 @@ from crossbfm.retarget.slip import lowest_local_points
 from crossbfm.robots.model import RobotModel
 
 FOOT_PAIRS = ("LeftFoot", "RightFoot")
+KNEE_PAIRS = ("LeftLeg", "RightLeg")
 _SOLE_FRONT_DIRECTIONS_W = np.array([[0.5, 0.1, -1.0], [0.5, -0.1, -1.0]])
 """Support directions (standing robot, facing +x) whose extreme points are the sole's front corners."""
 
@@ -120,7 +121,10 @@ def follow_foot_clearance(
         return pos_w
     floor_z = float(np.percentile(np.concatenate([pos_w[:, k, 2] + offsets[side] for side, k in feet]), 2.0))
     for side, k in feet:
-        pos_w[:, k, 2] = floor_z + clearance_m[:, side] - offsets[side]
+        raised = floor_z + clearance_m[:, side] - offsets[side] - pos_w[:, k, 2]
+        pos_w[:, k, 2] += raised
+        if KNEE_PAIRS[side] in humans:  # the knee follows, so the shin target keeps its length
+            pos_w[:, humans.index(KNEE_PAIRS[side]), 2] += raised
     return pos_w
 
 
