@@ -21,7 +21,9 @@ Ablations of CrossBFM's mink run, each changing one thing: ``-per-limb`` (one sc
 instead of per bone: elbow / arm-tip error), ``-no-feet`` (no sole clearance, no stance lock: foot
 slip), ``-collision`` (mink's collision-avoidance limit on: self-contacts and its cost in frames/s).
 Slip (a) is the foot body origin's, (b) the foot's lowest material point's, both while near the
-floor (:mod:`crossbfm.retarget.slip`); "toe" is the scaled human toe's on the same terms.
+floor (:mod:`crossbfm.retarget.slip`); "toe" is the scaled human toe's on the same terms, and
+"toe|heel" rule (b) on the human foot as two points, toe joint and heel (the robot's figure counts
+whichever point of its sole is lowest, so this is the like-for-like human figure).
 """
 
 from __future__ import annotations
@@ -39,10 +41,11 @@ from crossbfm.datasets.bvh import load_bvh
 from crossbfm.paths import shared_dir
 from crossbfm.retarget.base import IKSettings
 from crossbfm.retarget.compare import joint_mae_rad, read_reference_csv
+from crossbfm.retarget.ground import GroundSettings, analyse_human_ground
 from crossbfm.retarget.metrics import FLOATING_M, PENETRATION_M
 from crossbfm.retarget.retargeter import retarget_clip
-from crossbfm.retarget.slip import motion_foot_slip_m_s
-from crossbfm.retarget.targets import TargetSettings
+from crossbfm.retarget.slip import human_foot_slip_m_s, motion_foot_slip_m_s
+from crossbfm.retarget.targets import TargetSettings, human_heel_points_w
 from crossbfm.robots import compile_robot
 from crossbfm.robots.model import RobotModel
 from crossbfm.robots.resolve import robot_spec
@@ -72,13 +75,14 @@ COLUMNS = (
     ("foot_slip_body_origin_m_s", "slip a cm/s", "{:.1f}"),
     ("foot_slip_contact_point_m_s", "slip b cm/s", "{:.1f}"),
     ("human_toe_slip_m_s", "toe cm/s", "{:.1f}"),
+    ("human_foot_slip_m_s", "toe|heel cm/s", "{:.1f}"),
     ("self_contacts_per_frame", "self-cont/fr", "{:.2f}"),
     ("ik_iterations_mean", "iters/fr", "{:.1f}"),
     ("joint_mae_rad", "MAE ref rad", "{:.3f}"),
 )
 CM_KEYS = (
     "key_body_error_mean_m", "key_body_error_elbow_mean_m", "key_body_error_arm_tip_mean_m", "lowest_point_m",
-    "foot_slip_body_origin_m_s", "foot_slip_contact_point_m_s", "human_toe_slip_m_s",
+    "foot_slip_body_origin_m_s", "foot_slip_contact_point_m_s", "human_toe_slip_m_s", "human_foot_slip_m_s",
 )
 PERCENT_KEYS = ("penetration_frames_share", "floating_frames_share")
 
@@ -168,6 +172,14 @@ def _gmr_ground(robot: RobotModel, result) -> dict[str, float]:
     }
 
 
+def human_foot_slip(human, leg_scale: float) -> float:
+    """The human foot's contact-point slip [m/s] (toe joint and heel), scaled to the robot."""
+    ground = analyse_human_ground(human, GroundSettings())
+    toes = human.joint_pos_w[:, [human.skeleton.index("LeftToe"), human.skeleton.index("RightToe")]]
+    points = np.stack([toes, human_heel_points_w(human, ground)], axis=2)  # (T, 2, 2, 3)
+    return human_foot_slip_m_s(leg_scale * points, leg_scale * ground.floor_z_m, human.dt_s)
+
+
 def run_one(method: str, robot: RobotModel, human, reference: np.ndarray | None) -> dict:
     backend, settings, targets = METHODS[method]
     if backend == "gmr":
@@ -176,6 +188,7 @@ def run_one(method: str, robot: RobotModel, human, reference: np.ndarray | None)
     else:
         result = retarget_clip(human, robot, backend=backend, settings=settings, targets=targets)
         metrics = dict(result.metrics)
+    metrics["human_foot_slip_m_s"] = human_foot_slip(human, metrics["scale_leg"])
     metrics["fps"] = human.num_frames / result.timings_s["ik_cpu_s"]
     metrics["fps_wall"] = human.num_frames / result.timings_s["ik_s"]
     metrics["fps_end_to_end"] = human.num_frames / result.timings_s["total_s"]
@@ -254,8 +267,10 @@ def main(argv: list[str] | None = None) -> int:
         if peer and ours:
             slip_ratio = ours["foot_slip_contact_point_m_s"] / max(peer["foot_slip_contact_point_m_s"], 1e-9)
             toe_ratio = ours["foot_slip_contact_point_m_s"] / max(ours["human_toe_slip_m_s"], 1e-9)
+            foot_ratio = ours["foot_slip_contact_point_m_s"] / max(ours["human_foot_slip_m_s"], 1e-9)
             lines.append([robot_name, "mink / gmr", f"{ours['fps'] / peer['fps']:.1f}x"] + [""] * 8
-                         + [f"{slip_ratio:.2f}x", f"{toe_ratio:.2f}x toe"] + [""] * (len(COLUMNS) - 11))
+                         + [f"{slip_ratio:.2f}x", f"{toe_ratio:.2f}x toe", f"{foot_ratio:.2f}x toe|heel"]
+                         + [""] * (len(COLUMNS) - 12))
     widths = [max(len(row[i]) for row in lines) for i in range(len(header))]
     for row in lines:
         print("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)))

@@ -10,6 +10,8 @@
   scores 0 here; a body-origin metric sees the roll as motion.
 * Human toe: the scaled human toe joint's horizontal speed while it is within ``near_floor_m``
   of the (scaled) human floor on both frames.
+* Human foot: rule (b) on the human foot as two points, toe joint and heel (the robot's figure
+  follows whichever point of the sole is lowest, the toe figure only the toe).
 
 Each figure is the mean over the qualifying (foot, frame) pairs of both feet; 0 without any.
 """
@@ -135,15 +137,31 @@ def robot_foot_slip_m_s(
     }
 
 
+def human_foot_slip_m_s(points_w: np.ndarray, floor_z_m: float, dt_s: float, near_floor_m: float = NEAR_FLOOR_M) -> float:
+    """Contact-point slip (b) of the human feet [m/s]: on each frame the lowest of each foot's
+    points, followed to the next frame as the same point, while it is within ``near_floor_m`` of
+    the floor on both frames (the robot's rule, on a foot made of a few points).
+
+    Args:
+        points_w: ``(T, 2, P, 3)`` ``P`` points of the left/right foot (e.g. toe joint and heel),
+            scaled to the robot like ``floor_z_m``.
+    """
+    lowest = np.argmin(points_w[:-1, :, :, 2], axis=2)  # (T - 1, 2)
+    frames, sides = np.arange(len(points_w) - 1)[:, None], np.arange(2)[None]
+    now = points_w[frames, sides, lowest]  # (T - 1, 2, 3)
+    later = points_w[frames + 1, sides, lowest]
+    near = (now[..., 2] - floor_z_m <= near_floor_m) & (later[..., 2] - floor_z_m <= near_floor_m)  # (T - 1, 2)
+    steps = later[..., :2] - now[..., :2]
+    return _mean_speed([steps[:, 0], steps[:, 1]], [near[:, 0], near[:, 1]], dt_s)
+
+
 def human_toe_slip_m_s(toe_pos_w: np.ndarray, floor_z_m: float, dt_s: float, near_floor_m: float = NEAR_FLOOR_M) -> float:
     """Mean horizontal toe speed [m/s] while the toe is within ``near_floor_m`` of the floor on both frames.
 
     Args:
         toe_pos_w: ``(T, 2, 3)`` left/right toe joints (scaled to the robot, like ``floor_z_m``).
     """
-    near = toe_pos_w[:, :, 2] - floor_z_m <= near_floor_m  # (T, 2)
-    steps = np.diff(toe_pos_w[:, :, :2], axis=0)  # (T - 1, 2, 2)
-    return _mean_speed([steps[:, 0], steps[:, 1]], [near[:-1, 0] & near[1:, 0], near[:-1, 1] & near[1:, 1]], dt_s)
+    return human_foot_slip_m_s(toe_pos_w[:, :, None], floor_z_m, dt_s, near_floor_m)
 
 
 def motion_foot_slip_m_s(robot: RobotModel, qpos: np.ndarray, dt_s: float, lowest_point_m: np.ndarray | None = None) -> dict[str, float]:

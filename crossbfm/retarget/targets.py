@@ -249,18 +249,25 @@ def anatomical_frames_w(human: HumanMotion, foot_contact: np.ndarray) -> dict[st
     return frames
 
 
-def human_foot_clearance_m(human: HumanMotion, ground: HumanGround) -> np.ndarray:
-    """``(T, 2)`` left/right foot height above the floor [m]: the lower of the toe and the heel,
-    the heel being the ankle's height above its median height while the foot is flat."""
-    pos = human.joint_pos_w
-    out = np.empty((human.num_frames, 2))
+def human_heel_points_w(human: HumanMotion, ground: HumanGround) -> np.ndarray:
+    """``(T, 2, 3)`` left/right heel points [m]: the ankle joint moved down by its median height
+    above the floor while the foot is flat (its 5th percentile height where never flat), so a
+    flat foot's heel is on the floor (LAFAN1 has no heel joint)."""
+    heels = np.empty((human.num_frames, 2, 3))
     for side, name in enumerate(("Left", "Right")):
-        toe = pos[:, human.skeleton.index(f"{name}Toe"), 2]
-        ankle = pos[:, human.skeleton.index(f"{name}Foot"), 2]
+        ankle = human.joint_pos_w[:, human.skeleton.index(f"{name}Foot")]
         flat = ground.foot_flat[:, side]
-        ankle_flat = np.median(ankle[flat]) if flat.any() else np.percentile(ankle, 5.0)
-        out[:, side] = np.maximum(0.0, np.minimum(toe - ground.floor_z_m, ankle - ankle_flat))
-    return out
+        ankle_flat_z = np.median(ankle[flat, 2]) if flat.any() else np.percentile(ankle[:, 2], 5.0)
+        heels[:, side] = ankle - np.array([0.0, 0.0, ankle_flat_z - ground.floor_z_m])
+    return heels
+
+
+def human_foot_clearance_m(human: HumanMotion, ground: HumanGround) -> np.ndarray:
+    """``(T, 2)`` left/right foot height above the floor [m]: the lower of the toe and the heel
+    (:func:`human_heel_points_w`)."""
+    toes = human.joint_pos_w[:, [human.skeleton.index("LeftToe"), human.skeleton.index("RightToe")], 2]
+    heels = human_heel_points_w(human, ground)[:, :, 2]
+    return np.maximum(0.0, np.minimum(toes, heels) - ground.floor_z_m)
 
 
 def build_ik_targets(
