@@ -6,7 +6,12 @@ import mujoco
 import numpy as np
 import pytest
 
-from crossbfm.retarget.slip import human_toe_slip_m_s, lowest_material_points_w, robot_foot_slip_m_s
+from crossbfm.retarget.slip import (
+    human_foot_slip_m_s,
+    human_toe_slip_m_s,
+    lowest_material_points_w,
+    robot_foot_slip_m_s,
+)
 from crossbfm.robots.geometry import CollisionGeometry
 
 DT_S = 1.0 / 30.0
@@ -109,3 +114,20 @@ def test_human_toe_slip_counts_frames_near_the_floor():
     toe[:, 1, 0] = 0.3 * np.arange(6)  # right toe swings fast, 10 cm up
     toe[:, 1, 2] = 0.1
     assert human_toe_slip_m_s(toe, 0.0, DT_S) == pytest.approx(0.01 / DT_S)
+
+
+def test_human_foot_slip_follows_the_lowest_of_toe_and_heel():
+    num_frames = 8
+    feet = np.zeros((num_frames, 2, 2, 3))  # (T, side, [toe, heel], xyz)
+    feet[:, :, 1, 0] = -0.2  # heels 20 cm behind the toes
+    # left: toe 5 cm up, heel sliding back 1 cm per frame on the floor (a heel skim)
+    feet[:, 0, 0, 2] = 0.05
+    feet[:, 0, 1, 0] -= 0.01 * np.arange(num_frames)
+    # right: toe still on the floor while the heel rises (a roll onto the toe): no slip
+    feet[:, 1, 1, 2] = 0.01 * np.arange(num_frames)
+    assert human_foot_slip_m_s(feet, 0.0, DT_S) == pytest.approx(0.5 * 0.01 / DT_S)
+    # the toe alone sees nothing on the left foot: the robot's rule counts the heel too
+    assert human_toe_slip_m_s(feet[:, :, 0], 0.0, DT_S) == 0.0
+    # the point that was lowest is followed: the step where the left heel lifts 3 cm is not counted
+    feet[4:, 0, 1, 2] = 0.03
+    assert human_foot_slip_m_s(feet, 0.0, DT_S) == pytest.approx(0.01 / DT_S * 3 / 10)  # 3 left steps of 7, 7 right

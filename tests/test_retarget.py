@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -15,7 +16,8 @@ from crossbfm.retarget.base import IKSettings
 from crossbfm.retarget.compare import joint_mae_rad, read_reference_csv
 from crossbfm.retarget.ground import GroundSettings, analyse_human_ground
 from crossbfm.retarget.retargeter import retarget_clip
-from crossbfm.retarget.stance import sole_front_point_b
+from crossbfm.retarget.slip import NEAR_FLOOR_M, lowest_material_points_w
+from crossbfm.retarget.stance import sole_front_point_b, swing_lift_m
 from crossbfm.retarget.targets import (
     TargetSettings,
     build_ik_targets,
@@ -172,6 +174,73 @@ def test_stance_lock_holds_the_contact_point_and_yaw_and_releases_smoothly(walk,
         assert step.max() < free_step.max() + 0.01
         outside = ~ground.foot_contact[:, side]
         assert np.allclose(locked.pos_w[outside, k], free.pos_w[outside, k], atol=0.05)
+
+
+def _forward_kinematics(robot, qpos: np.ndarray):
+    """Per-frame ``geom_xpos``, ``geom_xmat``, ``xpos``, ``xmat`` of a robot motion."""
+    data = mujoco.MjData(robot.model)
+    out = []
+    for q in qpos:
+        data.qpos[:] = q
+        mujoco.mj_kinematics(robot.model, data)
+        out.append((data.geom_xpos.copy(), data.geom_xmat.copy(), data.xpos.copy(), data.xmat.copy()))
+    return [np.stack(a) for a in zip(*out, strict=True)]
+
+
+def test_the_robot_sole_stays_put_in_stance_and_leaves_without_a_jump(walk, g1, walk_g1):
+    """On the robot's motion (not its targets): while a human foot is planted, the robot sole's
+    front point stays within 1 cm; the first steps after lift-off move it as far as the human toe
+    moves (1 cm slack), so the released lock does not jump."""
+    ground = analyse_human_ground(walk, GroundSettings())
+    _, _, xpos, xmat = _forward_kinematics(g1, walk_g1.motion.qpos)
+    leg = walk_g1.metrics["scale_leg"]
+    for side, (foot, toe) in enumerate((("LeftFoot", "LeftToe"), ("RightFoot", "RightToe"))):
+        body = int(g1.ik_body_ids[[p.human for p in g1.config.ik_pairs].index(foot)])
+        front_w = xpos[:, body] + np.einsum("tij,j->ti", xmat[:, body].reshape(-1, 3, 3), sole_front_point_b(g1, body))
+        toe_w = leg * walk.joint_pos_w[:, walk.skeleton.index(toe)]
+        runs = [r for r in _contact_runs(ground.foot_contact[:, side]) if len(r) > 3]
+        assert len(runs) >= 3
+        lift_offs = 0
+        for run in runs:
+            assert np.ptp(front_w[run, :2], axis=0).max() < 0.01
+            after = np.arange(run[-1], run[-1] + 5)
+            if after[-1] < walk.num_frames:
+                robot_step = np.linalg.norm(np.diff(front_w[after, :2], axis=0), axis=1)
+                toe_step = np.linalg.norm(np.diff(toe_w[after, :2], axis=0), axis=1)
+                assert np.all(robot_step < toe_step + 0.01)
+                lift_offs += 1
+        assert lift_offs >= 2
+
+
+def test_swing_lift_rises_smoothly_from_each_contact():
+    contact = np.zeros((20, 2), dtype=bool)
+    contact[:5, 0] = contact[15:, 0] = True  # left: a 10-frame swing; right: never down
+    lift = swing_lift_m(contact, 0.03, 4)
+    assert np.all(lift[contact[:, 0], 0] == 0.0)
+    assert np.allclose(lift[8:12, 0], 0.03) and np.allclose(lift[:, 1], 0.03)
+    assert np.abs(np.diff(lift[:, 0])).max() <= 1.5 * 0.03 / 4 + 1e-12  # smoothstep's steepest slope
+    assert lift[5, 0] < 0.2 * 0.03 and lift[14, 0] < 0.2 * 0.03  # slow at lift-off and touchdown
+
+
+def test_swing_feet_clear_the_floor_band_between_contacts(lafan_dir, g1):
+    """dance1 has the foot skimming the floor between the human's contacts: away from any contact
+    the robot's foot stays above the slip metric's band, and contact-point slip is within 2x the
+    human toe's, with the ground targets kept."""
+    dance = load_bvh(lafan_dir / "dance1_subject1.bvh").slice_frames(0, FRAMES)
+    result = retarget_clip(dance, g1)
+    settings = TargetSettings()
+    ground = analyse_human_ground(dance, GroundSettings())
+    swing = swing_lift_m(ground.foot_contact, settings.swing_clearance_m, round(settings.swing_ramp_s * dance.fps))
+    geom_xpos, geom_xmat, _, _ = _forward_kinematics(g1, result.motion.qpos)
+    for side, foot in enumerate(("LeftFoot", "RightFoot")):
+        body = int(g1.ik_body_ids[[p.human for p in g1.config.ik_pairs].index(foot)])
+        lowest_z = lowest_material_points_w(g1.collision, geom_xpos, geom_xmat, body)[0][:, 2]
+        away = swing[:, side] == settings.swing_clearance_m
+        assert away.sum() >= 10
+        assert lowest_z[away].min() > NEAR_FLOOR_M
+    m = result.metrics
+    assert m["foot_slip_contact_point_m_s"] <= 2.0 * m["human_toe_slip_m_s"]
+    assert m["lowest_point_m"] >= -0.01 and m["floating_frames_share"] <= 0.01 and m["joint_limit_violations"] == 0
 
 
 def test_foot_targets_cut_the_slip(walk, g1, walk_g1):
@@ -367,3 +436,5 @@ def test_stage_refuses_self_collision_without_mink():
         RetargetStage()._robots(RetargetParams(robots=("g1",), backend="placo", self_collision=True))
     with pytest.raises(ConfigError, match="lock_release_s must be > 0"):
         RetargetStage()._robots(RetargetParams(robots=("g1",), lock_release_s=0.0))
+    with pytest.raises(ConfigError, match="swing_clearance_m must be >= 0 m"):
+        RetargetStage()._robots(RetargetParams(robots=("g1",), swing_clearance_m=-0.01))

@@ -64,6 +64,9 @@ class RetargetParams(Params):
     foot_clearance: bool = True
     stance_foot_lock: bool = True
     lock_release_s: float = 0.2
+    swing_clearance_m: float = 0.03
+    """A foot the human has not planted keeps its sole at least this high [m] (0: off)."""
+    swing_ramp_s: float = 0.13
     contact_height_m: float = 0.03
     contact_speed_m_s: float = 0.3
     ground_deadband_m: float = 0.05
@@ -95,6 +98,8 @@ def _settings(params: RetargetParams):
         foot_clearance=params.foot_clearance,
         stance_foot_lock=params.stance_foot_lock,
         lock_release_s=params.lock_release_s,
+        swing_clearance_m=params.swing_clearance_m,
+        swing_ramp_s=params.swing_ramp_s,
     )
     return ik, ground, targets
 
@@ -132,6 +137,11 @@ class RetargetStage(Stage):
             raise ConfigError(f"retarget.self_collision needs backend 'mink', got {params.backend!r}")
         if params.lock_release_s <= 0:
             raise ConfigError(f"retarget.lock_release_s must be > 0 s, got {params.lock_release_s}")
+        if params.swing_clearance_m < 0 or params.swing_ramp_s <= 0:
+            raise ConfigError(
+                f"retarget.swing_clearance_m must be >= 0 m and retarget.swing_ramp_s > 0 s, "
+                f"got {params.swing_clearance_m} and {params.swing_ramp_s}"
+            )
         configs, missing = [], {}
         for name in params.robots:
             config = load_robot(name)
