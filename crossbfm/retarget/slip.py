@@ -137,7 +137,9 @@ def robot_foot_slip_m_s(
     }
 
 
-def human_foot_slip_m_s(points_w: np.ndarray, floor_z_m: float, dt_s: float, near_floor_m: float = NEAR_FLOOR_M) -> float:
+def human_foot_slip_m_s(
+    points_w: np.ndarray, floor_z_m: float, dt_s: float, near_floor_m: float = NEAR_FLOOR_M
+) -> float:
     """Contact-point slip (b) of the human feet [m/s]: on each frame the lowest of each foot's
     points, followed to the next frame as the same point, while it is within ``near_floor_m`` of
     the floor on both frames (the robot's rule, on a foot made of a few points).

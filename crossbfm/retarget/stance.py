@@ -6,7 +6,14 @@ different height above the sole on every robot, so a scaled ankle puts a robot's
 skimming the floor where the human's clears it, and a stance foot above or into it. The target
 floor is the 2nd percentile over the clip of the feet's lowest points at the unadjusted targets
 (the human floor's definition, :mod:`crossbfm.retarget.ground`), so the targets' height relative
-to the pelvis keeps its scale.
+to the pelvis keeps its scale. The knee target moves up or down with its foot, so the shin target
+keeps its length and the IK does not split the difference (a swing foot left low and a stance foot
+high, which the per-frame ground shift then turns into a swing foot on the floor).
+
+Swing lift: while the human foot is not in contact its clearance is at least ``swing_clearance_m``
+(:func:`swing_lift_m`, reached smoothly from the nearest contact frame). Between contacts the
+human foot often skims the floor (toe or heel within 2 cm while moving at 1-3 m/s); a robot foot
+doing the same slides on the floor, which a tracking controller cannot follow.
 
 Stance-foot lock: for each foot IK pair (``LeftFoot``, ``RightFoot``), while the human foot is in contact:
 

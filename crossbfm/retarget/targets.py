@@ -15,9 +15,10 @@ the human's proportions at a smaller size gets one ratio everywhere; a wide-hipp
 feet apart instead of crossing them.
 
 Feet (:mod:`crossbfm.retarget.stance`): with ``foot_clearance`` the foot soles follow the human
-feet's height above the floor instead of the scaled ankles; with ``stance_foot_lock``, while a human foot is in contact, the robot foot's target keeps
-the horizontal position of its contact point and its yaw from touchdown
-.
+feet's height above the floor instead of the scaled ankles, and a foot the human has not planted
+keeps its sole at least ``swing_clearance_m`` up; with ``stance_foot_lock``, while a human foot is
+in contact, the robot foot's target keeps the horizontal position of its contact point and its yaw
+from touchdown.
 
 Orientation targets of the trunk and feet come from anatomical frames built from joint positions
 (x forward, y left, z up), so they do not depend on the source's joint-frame conventions: the pelvis (hips line and
@@ -312,7 +313,8 @@ def build_ik_targets(
         clearance_m = scales.leg * human_foot_clearance_m(human, ground)
         if settings.swing_clearance_m > 0:
             ramp_frames = max(1, round(settings.swing_ramp_s * human.fps))
-            clearance_m = np.maximum(clearance_m, swing_lift_m(ground.foot_contact, settings.swing_clearance_m, ramp_frames))
+            swing_m = swing_lift_m(ground.foot_contact, settings.swing_clearance_m, ramp_frames)
+            clearance_m = np.maximum(clearance_m, swing_m)
         pos_w = follow_foot_clearance(robot, pos_w, rot_w, clearance_m)
     if settings.stance_foot_lock:
         release_frames = max(1, round(settings.lock_release_s * human.fps))
