@@ -6,7 +6,14 @@ different height above the sole on every robot, so a scaled ankle puts a robot's
 skimming the floor where the human's clears it, and a stance foot above or into it. The target
 floor is the 2nd percentile over the clip of the feet's lowest points at the unadjusted targets
 (the human floor's definition, :mod:`crossbfm.retarget.ground`), so the targets' height relative
-to the pelvis keeps its scale.
+to the pelvis keeps its scale. The knee target moves up or down with its foot, so the shin target
+keeps its length and the IK does not split the difference (a swing foot left low and a stance foot
+high, which the per-frame ground shift then turns into a swing foot on the floor).
+
+Swing lift: while the human foot is not in contact its clearance is at least ``swing_clearance_m``
+(:func:`swing_lift_m`, reached smoothly from the nearest contact frame). Between contacts the
+human foot often skims the floor (toe or heel within 2 cm while moving at 1-3 m/s); a robot foot
+doing the same slides on the floor, which a tracking controller cannot follow.
 
 Stance-foot lock: for each foot IK pair (``LeftFoot``, ``RightFoot``), while the human foot is in contact:
 
@@ -30,6 +37,7 @@ from crossbfm.retarget.slip import lowest_local_points
 from crossbfm.robots.model import RobotModel
 
 FOOT_PAIRS = ("LeftFoot", "RightFoot")
+KNEE_PAIRS = ("LeftLeg", "RightLeg")
 _SOLE_FRONT_DIRECTIONS_W = np.array([[0.5, 0.1, -1.0], [0.5, -0.1, -1.0]])
 """Support directions (standing robot, facing +x) whose extreme points are the sole's front corners."""
 
@@ -120,8 +128,35 @@ def follow_foot_clearance(
         return pos_w
     floor_z = float(np.percentile(np.concatenate([pos_w[:, k, 2] + offsets[side] for side, k in feet]), 2.0))
     for side, k in feet:
-        pos_w[:, k, 2] = floor_z + clearance_m[:, side] - offsets[side]
+        raised = floor_z + clearance_m[:, side] - offsets[side] - pos_w[:, k, 2]
+        pos_w[:, k, 2] += raised
+        if KNEE_PAIRS[side] in humans:  # the knee follows, so the shin target keeps its length
+            pos_w[:, humans.index(KNEE_PAIRS[side]), 2] += raised
     return pos_w
+
+
+def swing_lift_m(foot_contact: np.ndarray, lift_m: float, ramp_frames: int) -> np.ndarray:
+    """``(T, 2)`` least sole clearance [m] of each foot: 0 on the human's contact frames of that
+    foot, rising as a smoothstep of the distance to its nearest contact frame to ``lift_m`` at
+    ``ramp_frames`` frames away (no jump, no vertical speed at lift-off and touchdown); ``lift_m``
+    throughout for a foot that never touches.
+
+    Args:
+        foot_contact: ``(T, 2)`` left/right human foot in contact.
+    """
+    num_frames = len(foot_contact)
+    frames = np.arange(num_frames)
+    lift = np.full((num_frames, 2), lift_m)
+    for side in range(2):
+        contacts = np.flatnonzero(foot_contact[:, side])
+        if not contacts.size:
+            continue
+        after = np.clip(np.searchsorted(contacts, frames), 0, contacts.size - 1)
+        before = np.clip(after - 1, 0, contacts.size - 1)
+        distance = np.minimum(np.abs(contacts[after] - frames), np.abs(frames - contacts[before]))
+        ramp = np.minimum(1.0, distance / max(ramp_frames, 1))
+        lift[:, side] = lift_m * ramp**2 * (3.0 - 2.0 * ramp)
+    return lift
 
 
 def _yaw_rad(rot: np.ndarray, forward_b: np.ndarray) -> float:

@@ -15,9 +15,10 @@ the human's proportions at a smaller size gets one ratio everywhere; a wide-hipp
 feet apart instead of crossing them.
 
 Feet (:mod:`crossbfm.retarget.stance`): with ``foot_clearance`` the foot soles follow the human
-feet's height above the floor instead of the scaled ankles; with ``stance_foot_lock``, while a human foot is in contact, the robot foot's target keeps
-the horizontal position of its contact point and its yaw from touchdown
-.
+feet's height above the floor instead of the scaled ankles, and a foot the human has not planted
+keeps its sole at least ``swing_clearance_m`` up; with ``stance_foot_lock``, while a human foot is
+in contact, the robot foot's target keeps the horizontal position of its contact point and its yaw
+from touchdown.
 
 Orientation targets of the trunk and feet come from anatomical frames built from joint positions
 (x forward, y left, z up), so they do not depend on the source's joint-frame conventions: the pelvis (hips line and
@@ -61,12 +62,16 @@ class TargetSettings:
         foot_clearance: Foot soles at the human feet's (scaled) height above the floor.
         stance_foot_lock: Hold a stance foot's contact point (horizontal) and yaw from touchdown.
         lock_release_s: After lift-off the lock's correction fades to zero over this time [s].
+        swing_clearance_m: With ``foot_clearance``, a foot the human has not planted keeps its sole
+            at least this high [m] (0: off), reached ``swing_ramp_s`` [s] from a contact frame.
     """
 
     bone_scales: Literal["per_bone", "per_limb"] = "per_bone"
     foot_clearance: bool = True
     stance_foot_lock: bool = True
     lock_release_s: float = 0.2
+    swing_clearance_m: float = 0.03
+    swing_ramp_s: float = 0.13
 
 
 @dataclass(frozen=True)
@@ -245,18 +250,25 @@ def anatomical_frames_w(human: HumanMotion, foot_contact: np.ndarray) -> dict[st
     return frames
 
 
-def human_foot_clearance_m(human: HumanMotion, ground: HumanGround) -> np.ndarray:
-    """``(T, 2)`` left/right foot height above the floor [m]: the lower of the toe and the heel,
-    the heel being the ankle's height above its median height while the foot is flat."""
-    pos = human.joint_pos_w
-    out = np.empty((human.num_frames, 2))
+def human_heel_points_w(human: HumanMotion, ground: HumanGround) -> np.ndarray:
+    """``(T, 2, 3)`` left/right heel points [m]: the ankle joint moved down by its median height
+    above the floor while the foot is flat (its 5th percentile height where never flat), so a
+    flat foot's heel is on the floor (LAFAN1 has no heel joint)."""
+    heels = np.empty((human.num_frames, 2, 3))
     for side, name in enumerate(("Left", "Right")):
-        toe = pos[:, human.skeleton.index(f"{name}Toe"), 2]
-        ankle = pos[:, human.skeleton.index(f"{name}Foot"), 2]
+        ankle = human.joint_pos_w[:, human.skeleton.index(f"{name}Foot")]
         flat = ground.foot_flat[:, side]
-        ankle_flat = np.median(ankle[flat]) if flat.any() else np.percentile(ankle, 5.0)
-        out[:, side] = np.maximum(0.0, np.minimum(toe - ground.floor_z_m, ankle - ankle_flat))
-    return out
+        ankle_flat_z = np.median(ankle[flat, 2]) if flat.any() else np.percentile(ankle[:, 2], 5.0)
+        heels[:, side] = ankle - np.array([0.0, 0.0, ankle_flat_z - ground.floor_z_m])
+    return heels
+
+
+def human_foot_clearance_m(human: HumanMotion, ground: HumanGround) -> np.ndarray:
+    """``(T, 2)`` left/right foot height above the floor [m]: the lower of the toe and the heel
+    (:func:`human_heel_points_w`)."""
+    toes = human.joint_pos_w[:, [human.skeleton.index("LeftToe"), human.skeleton.index("RightToe")], 2]
+    heels = human_heel_points_w(human, ground)[:, :, 2]
+    return np.maximum(0.0, np.minimum(toes, heels) - ground.floor_z_m)
 
 
 def build_ik_targets(
@@ -276,7 +288,7 @@ def build_ik_targets(
     import mujoco
 
     from crossbfm.retarget.hands import hand_rotation_targets_w
-    from crossbfm.retarget.stance import follow_foot_clearance, lock_stance_feet
+    from crossbfm.retarget.stance import follow_foot_clearance, lock_stance_feet, swing_lift_m
 
     settings = settings or TargetSettings()
     scales = compute_scales(human, robot, settings.bone_scales)
@@ -298,7 +310,12 @@ def build_ik_targets(
     for k, hand_rot_w in hand_rotation_targets_w(human, robot).items():
         rot_w[:, k] = hand_rot_w
     if settings.foot_clearance:
-        pos_w = follow_foot_clearance(robot, pos_w, rot_w, scales.leg * human_foot_clearance_m(human, ground))
+        clearance_m = scales.leg * human_foot_clearance_m(human, ground)
+        if settings.swing_clearance_m > 0:
+            ramp_frames = max(1, round(settings.swing_ramp_s * human.fps))
+            swing_m = swing_lift_m(ground.foot_contact, settings.swing_clearance_m, ramp_frames)
+            clearance_m = np.maximum(clearance_m, swing_m)
+        pos_w = follow_foot_clearance(robot, pos_w, rot_w, clearance_m)
     if settings.stance_foot_lock:
         release_frames = max(1, round(settings.lock_release_s * human.fps))
         pos_w, rot_w = lock_stance_feet(robot, pos_w, rot_w, ground.foot_contact, release_frames)
