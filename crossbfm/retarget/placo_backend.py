@@ -68,6 +68,8 @@ class PlacoBackend:
             self.wrapper = placo.RobotWrapper(str(path), flags)
         for name in robot.joint_names:
             self.wrapper.set_velocity_limit(name, robot.config.max_joint_speed_rad_s)
+        self.joint_offsets = np.array([self.wrapper.get_joint_offset(name) for name in robot.joint_names])
+        self.placement_pos, self.placement_rot, self.placement_quat = self._free_joint_placement()
         self.solver = placo.KinematicsSolver(self.wrapper)
         self.solver.mask_fbase(False)
         self.solver.enable_joint_limits(True)
@@ -99,13 +101,31 @@ class PlacoBackend:
         self.wrapper.update_kinematics()
         self.first = True
 
-    def _qpos(self) -> np.ndarray:
-        qpos = np.empty(self.robot.model.nq)
+    def _free_joint_placement(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, rotation matrix and ``w x y z`` quaternion of the free joint's frame: the root
+        pose is that placement times the displacement in ``q[:7]``."""
+        state = self.wrapper.state
+        q = state.q.copy()
+        identity = q.copy()
+        identity[:7] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+        state.q = identity
+        self.wrapper.update_kinematics()
         transform = self.wrapper.get_T_world_fbase()
-        qpos[:3] = transform[:3, 3]
-        qpos[3:7] = matrix_to_quat(transform[:3, :3])
-        for name, adr in zip(self.robot.joint_names, self.robot.joint_qpos_adr, strict=True):
-            qpos[adr] = self.wrapper.get_joint(name)
+        state.q = q
+        self.wrapper.update_kinematics()
+        return transform[:3, 3].copy(), transform[:3, :3].copy(), matrix_to_quat(transform[:3, :3])
+
+    def _qpos(self) -> np.ndarray:
+        """MuJoCo ``qpos`` of placo's state ``q`` (free joint ``x y z qx qy qz qw`` relative to its
+        placement, then the joints at their offsets); root quaternion ``w x y z`` with ``w >= 0``."""
+        import mujoco
+
+        q = self.wrapper.state.q
+        qpos = np.empty(self.robot.model.nq)
+        qpos[:3] = self.placement_pos + self.placement_rot @ q[:3]
+        mujoco.mju_mulQuat(qpos[3:7], self.placement_quat, q[[6, 3, 4, 5]])
+        qpos[3:7] /= np.linalg.norm(qpos[3:7]) if qpos[3] >= 0 else -np.linalg.norm(qpos[3:7])
+        qpos[self.robot.joint_qpos_adr] = q[self.joint_offsets]
         return qpos
 
     def _iterate(self, iterations: int, dt_s: float, velocity_limits: bool) -> int:

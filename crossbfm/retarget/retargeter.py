@@ -13,6 +13,7 @@ from crossbfm.errors import CrossBFMError, InputError
 from crossbfm.retarget.base import IKBackend, IKSettings
 from crossbfm.retarget.ground import GroundSettings, analyse_human_ground, ground_heights_m
 from crossbfm.retarget.metrics import quality_metrics
+from crossbfm.retarget.poses import clip_poses
 from crossbfm.retarget.requirements import check_retargetable
 from crossbfm.retarget.slip import human_toe_slip_m_s, robot_foot_slip_m_s
 from crossbfm.retarget.targets import KEY_BODY_HUMAN, TargetSettings, build_ik_targets, scaled_joint_positions_w
@@ -24,7 +25,9 @@ BACKENDS = ("mink", "placo")
 @dataclass(frozen=True)
 class RetargetResult:
     """A retargeted clip, its quality metrics (deterministic) and its timings (not): ``ik_s``
-    wall and ``ik_cpu_s`` process CPU time of the IK loop, ``total_s`` wall time of the call."""
+    wall and ``ik_cpu_s`` process CPU time of the IK loop, ``post_ik_cpu_s`` CPU time of
+    everything after it (kinematics, self-contacts, ground, metrics, velocities), ``total_s`` wall
+    and ``total_cpu_s`` CPU time of the whole call (targets included)."""
 
     motion: RobotMotion
     metrics: dict
@@ -67,14 +70,12 @@ def retarget_clip(
 ) -> RetargetResult:
     """Retarget ``human`` onto ``robot`` with a backend name (:data:`BACKENDS`) or an
     :class:`IKBackend` instance; an IK failure raises :class:`InputError` with clip and frame."""
-    import mujoco
-
     settings = settings or IKSettings()
     ground = ground or GroundSettings()
     target_settings = targets or TargetSettings()
     where = f"clip {human.clip!r} robot {robot.name!r}"
     check_retargetable(human.skeleton.joint_names, human.num_frames, where)
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     bad = ~np.all(np.isfinite(human.joint_pos_w), axis=(1, 2))
     if bad.any():
         t = int(np.argmax(bad))
@@ -100,21 +101,12 @@ def retarget_clip(
             raise InputError(f"{where}: IK diverged (non-finite qpos) at frame {human.start_frame + t}")
     ik_seconds, ik_cpu_seconds = time.perf_counter() - ik_started, time.process_time() - ik_cpu_started
 
-    data = mujoco.MjData(model)
-    geom_xpos = np.empty((num_frames, model.ngeom, 3))
-    geom_xmat = np.empty((num_frames, model.ngeom, 9))
-    body_xpos = np.empty((num_frames, model.nbody, 3))
-    key_pos = np.full((num_frames, 8, 3), np.nan)
-    self_contacts = np.empty(num_frames, dtype=np.int64)
+    post_cpu_started = time.process_time()
+    poses = clip_poses(robot, qpos)
     present = robot.key_present
-    for t in range(num_frames):
-        data.qpos[:] = qpos[t]
-        mujoco.mj_kinematics(model, data)
-        mujoco.mj_collision(model, data)
-        self_contacts[t] = data.ncon
-        geom_xpos[t], geom_xmat[t], body_xpos[t] = data.geom_xpos, data.geom_xmat, data.xpos
-        key_pos[t, present] = robot.point_positions_w(data, robot.key_body_ids[present], robot.key_offsets_m[present])
-    lowest_before = robot.collision.lowest_point_z(geom_xpos, geom_xmat)
+    key_pos = np.full((num_frames, 8, 3), np.nan)
+    key_pos[:, present] = poses.points_w(robot.key_body_ids[present], robot.key_offsets_m[present])
+    lowest_before = robot.collision.lowest_point_z(poses.geom_xpos, poses.geom_xmat)
     shift = ground_heights_m(human_ground, targets.scales.leg, ground) - lowest_before
     key_target = scaled_joint_positions_w(human, targets.scales)[:, [human.skeleton.index(n) for n in KEY_BODY_HUMAN]]
     metrics = quality_metrics(
@@ -126,13 +118,15 @@ def retarget_clip(
         joint_limited=robot.joint_limited,
         lowest_z_m=lowest_before + shift,
         human_foot_contact=human_ground.foot_contact,
-        self_contacts=self_contacts,
+        self_contacts=poses.self_contacts,
         iterations=iterations,
         ground_shift_m=shift,
         dt_s=human.dt_s,
     )
     feet = [int(b) for b in robot.key_body_ids[[1, 5]] if b >= 0]
-    slip = robot_foot_slip_m_s(robot.collision, geom_xpos, geom_xmat, body_xpos, feet, shift, human.dt_s) if feet else {}
+    slip = (
+        robot_foot_slip_m_s(robot.collision, poses.geom_xpos, poses.geom_xmat, poses.body_xpos, feet, shift, human.dt_s) if feet else {}
+    )
     toes = [human.skeleton.index("LeftToe"), human.skeleton.index("RightToe")]
     leg = targets.scales.leg
     slip["human_toe_slip_m_s"] = human_toe_slip_m_s(leg * human.joint_pos_w[:, toes], leg * human_ground.floor_z_m, human.dt_s)
@@ -152,8 +146,13 @@ def retarget_clip(
         key_body_pos_w=key_pos,
         start_frame=human.start_frame,
     )
-    total = time.perf_counter() - started
-    timings = {"ik_s": ik_seconds, "ik_cpu_s": ik_cpu_seconds, "total_s": total}
+    timings = {
+        "ik_s": ik_seconds,
+        "ik_cpu_s": ik_cpu_seconds,
+        "post_ik_cpu_s": time.process_time() - post_cpu_started,
+        "total_s": time.perf_counter() - started,
+        "total_cpu_s": time.process_time() - cpu_started,
+    }
     return RetargetResult(motion, metrics, timings, lowest_before, human_ground.foot_contact)
 
 

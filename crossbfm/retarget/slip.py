@@ -149,19 +149,11 @@ def human_toe_slip_m_s(toe_pos_w: np.ndarray, floor_z_m: float, dt_s: float, nea
 def motion_foot_slip_m_s(robot: RobotModel, qpos: np.ndarray, dt_s: float, lowest_point_m: np.ndarray | None = None) -> dict[str, float]:
     """Slip (a) and (b) of a robot motion ``qpos`` ``(T, nq)``, as it
     stands or moved vertically so that its lowest collision point is at ``lowest_point_m`` ``(T,)``."""
-    import mujoco
+    from crossbfm.retarget.poses import clip_poses
 
-    model = robot.model
-    data = mujoco.MjData(model)
-    geom_xpos = np.empty((len(qpos), model.ngeom, 3))
-    geom_xmat = np.empty((len(qpos), model.ngeom, 9))
-    body_xpos = np.empty((len(qpos), model.nbody, 3))
-    for t, q in enumerate(qpos):
-        data.qpos[:] = q
-        mujoco.mj_kinematics(model, data)
-        geom_xpos[t], geom_xmat[t], body_xpos[t] = data.geom_xpos, data.geom_xmat, data.xpos
+    poses = clip_poses(robot, qpos, self_contacts=False)
     shift = np.zeros(len(qpos))
     if lowest_point_m is not None:
-        shift = lowest_point_m - robot.collision.lowest_point_z(geom_xpos, geom_xmat)
+        shift = lowest_point_m - robot.collision.lowest_point_z(poses.geom_xpos, poses.geom_xmat)
     feet = [int(b) for b in robot.key_body_ids[[1, 5]] if b >= 0]
-    return robot_foot_slip_m_s(robot.collision, geom_xpos, geom_xmat, body_xpos, feet, shift, dt_s)
+    return robot_foot_slip_m_s(robot.collision, poses.geom_xpos, poses.geom_xmat, poses.body_xpos, feet, shift, dt_s)

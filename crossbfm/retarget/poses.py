@@ -1,0 +1,76 @@
+"""The post-IK pass: body and geom poses of every frame of a retargeted clip, and its self-contacts.
+
+One ``mj_kinematics`` and one ``mj_collision`` per frame, each pose array copied into a
+``(T, ...)`` array; everything the metrics read afterwards (key bodies, lowest points, slip) is
+numpy over all frames. Self-contacts are MuJoCo's ``ncon``.
+
+``mj_collision`` runs with the model's ``vis.global.bvactive`` off: that viewer flag makes every
+call clear and mark the activity flags of every bounding-volume node of every mesh (G1: about
+``1e5`` nodes), which cost G1 several times the collision test itself and changes no contact.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from crossbfm.robots.model import RobotModel
+
+
+@dataclass(frozen=True)
+class ClipPoses:
+    """MuJoCo kinematics of ``T`` frames (world frame, before any ground shift).
+
+    Attributes:
+        body_xpos: ``(T, nbody, 3)`` body origins [m]; ``body_xmat`` ``(T, nbody, 9)``.
+        geom_xpos: ``(T, ngeom, 3)`` geom origins [m]; ``geom_xmat`` ``(T, ngeom, 9)``.
+        self_contacts: ``(T,)`` contacts per frame (``ncon`` after ``mj_collision``), or ``None``.
+    """
+
+    body_xpos: np.ndarray
+    body_xmat: np.ndarray
+    geom_xpos: np.ndarray
+    geom_xmat: np.ndarray
+    self_contacts: np.ndarray | None
+
+    def points_w(self, body_ids: np.ndarray, offsets_m: np.ndarray) -> np.ndarray:
+        """``(T, K, 3)`` world positions of points ``offsets_m`` ``(K, 3)`` fixed in bodies ``body_ids``."""
+        rot = self.body_xmat[:, body_ids].reshape(len(self.body_xmat), -1, 3, 3)
+        return self.body_xpos[:, body_ids] + np.einsum("tkij,kj->tki", rot, offsets_m)
+
+
+@contextlib.contextmanager
+def bounding_volume_marks_off(model) -> Iterator[None]:
+    """``model.vis.global.bvactive`` off inside the block (restored after): no viewer marks in ``mj_collision``."""
+    marks = model.vis.global_.bvactive
+    model.vis.global_.bvactive = 0
+    try:
+        yield
+    finally:
+        model.vis.global_.bvactive = marks
+
+
+def clip_poses(robot: RobotModel, qpos: np.ndarray, *, self_contacts: bool = True) -> ClipPoses:
+    """Kinematics of ``qpos`` ``(T, nq)`` and, if ``self_contacts``, MuJoCo's contact count per frame."""
+    import mujoco
+
+    model = robot.model
+    data = mujoco.MjData(model)
+    num_frames = len(qpos)
+    body_xpos = np.empty((num_frames, model.nbody, 3))
+    body_xmat = np.empty((num_frames, model.nbody, 9))
+    geom_xpos = np.empty((num_frames, model.ngeom, 3))
+    geom_xmat = np.empty((num_frames, model.ngeom, 9))
+    contacts = np.zeros(num_frames, dtype=np.int64) if self_contacts else None
+    with bounding_volume_marks_off(model):
+        for t in range(num_frames):
+            data.qpos[:] = qpos[t]
+            mujoco.mj_kinematics(model, data)
+            body_xpos[t], body_xmat[t], geom_xpos[t], geom_xmat[t] = data.xpos, data.xmat, data.geom_xpos, data.geom_xmat
+            if self_contacts:
+                mujoco.mj_collision(model, data)
+                contacts[t] = data.ncon
+    return ClipPoses(body_xpos, body_xmat, geom_xpos, geom_xmat, contacts)
