@@ -1,14 +1,22 @@
-"""The mink backend: mink's QP assembly, limits and daqp, with all frame tasks in one task.
+"""The mink backend: mink's tasks, limits and configuration, its QP solved by daqp directly.
 
 mink's ``FrameTask`` costs tens of microseconds of Python per body per iteration (Lie-group
 objects); the retargeter tracks 10-14 bodies, so :class:`StackedPointTask` implements mink's ``Task``
 interface for all pairs at once: one vectorised error and one ``mj_jac`` per point into a
 preallocated ``(6K, nv)`` Jacobian. Errors are world-frame (position, rotation vector), matched
 with MuJoCo's world-frame Jacobians.
+
+Each iteration solves the QP of ``mink.solve_ik`` (the tasks' weighted residuals stacked into
+``H = W^T W + damping``, mink's ``ConfigurationLimit`` and ``VelocityLimit``), with two things done
+once instead of per iteration: the joint limits are simple bounds on the step (both mink limits
+bound one coordinate each, so they are daqp's box constraints, their intersection computed in
+numpy), and daqp is called without ``qpsolvers``' problem building and mink's limit check. Only
+the self-collision limit, where on, adds general inequality rows.
 """
 
 from __future__ import annotations
 
+import daqp
 import mink
 import mujoco
 import numpy as np
@@ -16,12 +24,14 @@ import numpy as np
 from crossbfm.errors import CrossBFMError
 from crossbfm.retarget.base import IKSettings, self_collision_pairs
 from crossbfm.robots.model import RobotModel
-from crossbfm.rotations import matrix_to_rotvec
+
+_UNBOUNDED = 1e30
+"""daqp's infinity."""
 
 
 class StackedPointTask(mink.Task):
     """Position tasks of the K IK points and orientation tasks of the bodies that have one, as
-    one mink task: error ``(3 Kp + 3 Ko,)`` (positions [m], then rotation vectors [rad])."""
+    one mink task: error ``(3 Kp + 3 Ko,)`` (positions [m], then world-frame rotation vectors [rad])."""
 
     def __init__(self, robot: RobotModel) -> None:
         pairs = robot.config.ik_pairs
@@ -36,14 +46,18 @@ class StackedPointTask(mink.Task):
         ])
         super().__init__(cost=self.full_cost.copy(), gain=1.0, lm_damping=0.0)
         self.pos_target_w = np.zeros((len(self.position_pairs), 3))
-        self.rot_target_w = np.broadcast_to(np.eye(3), (len(self.orientation_pairs), 3, 3)).copy()
+        self.target_quat_inverse = np.tile([1.0, 0.0, 0.0, 0.0], (len(self.orientation_pairs), 1))
+        """``(Ko, 4)`` inverses of the orientation targets (``w x y z``)."""
         nv = robot.model.nv
         self._jac = np.zeros((len(self.position_pairs) + len(self.orientation_pairs), 3, nv))
 
     def set_targets(self, pos_w: np.ndarray, rot_w: np.ndarray) -> None:
         """Targets of all K pairs ``(K, 3)`` / ``(K, 3, 3)`` (unused rows are ignored)."""
         self.pos_target_w[:] = pos_w[self.position_pairs]
-        self.rot_target_w[:] = rot_w[self.orientation_pairs]
+        quat = np.empty(4)
+        for k, pair in enumerate(self.orientation_pairs.tolist()):
+            mujoco.mju_mat2Quat(quat, rot_w[pair].reshape(-1))
+            mujoco.mju_negQuat(self.target_quat_inverse[k], quat)
 
     def set_cost_mask(self, position_mask: np.ndarray | None) -> None:
         """Keep the position cost only of pairs where ``position_mask`` (K,) is true (``None``: all)."""
@@ -57,49 +71,74 @@ class StackedPointTask(mink.Task):
         rot = data.xmat[self.position_bodies].reshape(-1, 3, 3)
         return data.xpos[self.position_bodies] + np.einsum("kij,kj->ki", rot, self.offsets_m)
 
-    def compute_error(self, configuration: mink.Configuration) -> np.ndarray:
-        data = configuration.data
-        pos_err = self._points_w(data) - self.pos_target_w
-        rot = data.xmat[self.orientation_bodies].reshape(-1, 3, 3)
-        rot_err = matrix_to_rotvec(rot @ np.swapaxes(self.rot_target_w, -1, -2))
-        return np.concatenate([pos_err.reshape(-1), rot_err.reshape(-1)])
+    def _error(self, data, points_w: np.ndarray) -> np.ndarray:
+        """Position errors, then world-frame rotation vectors of ``R R*^T`` (``q q*^-1`` by MuJoCo's
+        quaternion functions, principal angle)."""
+        first = 3 * len(self.position_pairs)
+        error = np.empty(first + 3 * len(self.orientation_pairs))
+        error[:first] = (points_w - self.pos_target_w).reshape(-1)
+        relative = np.empty(4)
+        for k, body in enumerate(self.orientation_bodies.tolist()):
+            mujoco.mju_mulQuat(relative, data.xquat[body], self.target_quat_inverse[k])
+            mujoco.mju_quat2Vel(error[first + 3 * k : first + 3 * k + 3], relative, 1.0)
+        return error
 
-    def compute_jacobian(self, configuration: mink.Configuration) -> np.ndarray:
-        model, data = configuration.model, configuration.data
-        points = self._points_w(data)
+    def _jacobian(self, model, data, points_w: np.ndarray) -> np.ndarray:
         jac = self._jac
         for k, body in enumerate(self.position_bodies):
-            mujoco.mj_jac(model, data, jac[k], None, points[k], body)
+            mujoco.mj_jac(model, data, jac[k], None, points_w[k], body)
         first = len(self.position_bodies)
         for k, body in enumerate(self.orientation_bodies):
             mujoco.mj_jacBody(model, data, None, jac[first + k], body)
         return jac.reshape(-1, model.nv)
 
+    def compute_error(self, configuration: mink.Configuration) -> np.ndarray:
+        return self._error(configuration.data, self._points_w(configuration.data))
+
+    def compute_jacobian(self, configuration: mink.Configuration) -> np.ndarray:
+        return self._jacobian(configuration.model, configuration.data, self._points_w(configuration.data))
+
+    def compute_qp_residual(self, configuration: mink.Configuration) -> tuple[np.ndarray, np.ndarray, float]:
+        """mink's weighted residual, the IK points computed once for the error and the Jacobian."""
+        points_w = self._points_w(configuration.data)
+        return self._weighted_residual(
+            self._error(configuration.data, points_w), self._jacobian(configuration.model, configuration.data, points_w)
+        )
+
 
 class MinkBackend:
-    """Frame-by-frame differential IK with mink (``solve_ik`` with daqp)."""
+    """Frame-by-frame differential IK with mink's tasks and limits, solved by daqp."""
 
     def __init__(self, robot: RobotModel, settings: IKSettings, dt_s: float) -> None:
         pairs = robot.config.ik_pairs
+        model = robot.model
         self.robot, self.settings, self.dt_s = robot, settings, dt_s
-        self.configuration = mink.Configuration(robot.model)
+        self.configuration = mink.Configuration(model)
         self.points = StackedPointTask(robot)
         self.root_only = np.array([p.point.body == robot.config.root_body for p in pairs])
-        self.posture = mink.PostureTask(robot.model, cost=settings.posture_weight)
+        self.posture = mink.PostureTask(model, cost=settings.posture_weight)
         self.posture.set_target(robot.standing_qpos)
-        self.position_limits = [mink.ConfigurationLimit(robot.model)]
-        if settings.self_collision:
-            self.position_limits.append(
-                mink.CollisionAvoidanceLimit(
-                    robot.model,
-                    self_collision_pairs(robot, settings.self_collision_distance_m),
-                    minimum_distance_from_collisions=settings.self_collision_distance_m,
-                    collision_detection_distance=settings.self_collision_distance_m + 0.02,
-                )
-            )
+        self.tasks = [self.points, self.posture]
+        position = mink.ConfigurationLimit(model)
+        if len(position._ball_qposadr):
+            raise CrossBFMError(f"robot {robot.name!r}: the mink backend bounds hinge and slide joints only; the model has limited ball joints")
+        # step bounds [rad or m] of each dof: mink's ConfigurationLimit (gain x distance to the limit)
+        self.limited_dofs = position.indices
+        self.limited_qpos = model.jnt_qposadr[model.dof_jntid[self.limited_dofs]]
+        self.lower_qpos, self.upper_qpos = position.lower[self.limited_qpos], position.upper[self.limited_qpos]
+        self.position_gain = position.gain
         speeds = {name: robot.config.max_joint_speed_rad_s for name in robot.joint_names}
-        self.all_limits = self.position_limits + (
-            [mink.VelocityLimit(robot.model, speeds)] if settings.velocity_limits else []
+        velocity = mink.VelocityLimit(model, speeds)
+        self.speed_dofs, self.max_speed = velocity.indices, velocity.limit
+        self.collision = (
+            mink.CollisionAvoidanceLimit(
+                model,
+                self_collision_pairs(robot, settings.self_collision_distance_m),
+                minimum_distance_from_collisions=settings.self_collision_distance_m,
+                collision_detection_distance=settings.self_collision_distance_m + 0.02,
+            )
+            if settings.self_collision
+            else None
         )
         self.first = True
 
@@ -107,13 +146,39 @@ class MinkBackend:
         self.configuration.update(np.array(qpos, dtype=np.float64))
         self.first = True
 
-    def _iterate(self, iterations: int, dt_s: float, limits) -> int:
-        tasks = [self.points, self.posture]
+    def _velocity(self, dt_s: float, speed_limited: bool) -> np.ndarray:
+        """The QP's solution: tangent velocity ``(nv,)`` for one step of ``dt_s``."""
+        configuration = self.configuration
+        nv = configuration.model.nv
+        residuals = [task.compute_qp_residual(configuration) for task in self.tasks]
+        weighted = np.vstack([r[0] for r in residuals])
+        hessian = weighted.T @ weighted
+        hessian.flat[:: nv + 1] += self.settings.damping + sum(r[2] for r in residuals)
+        linear = -(np.concatenate([r[1] for r in residuals]) @ weighted)
+        q = configuration.q[self.limited_qpos]
+        upper = np.full(nv, _UNBOUNDED)
+        lower = np.full(nv, -_UNBOUNDED)
+        upper[self.limited_dofs] = self.position_gain * (self.upper_qpos - q)
+        lower[self.limited_dofs] = -self.position_gain * (q - self.lower_qpos)
+        if speed_limited:
+            step = self.max_speed * dt_s
+            upper[self.speed_dofs] = np.minimum(upper[self.speed_dofs], step)
+            lower[self.speed_dofs] = np.maximum(lower[self.speed_dofs], -step)
+        rows = np.zeros((0, nv))
+        if self.collision is not None:
+            inequality = self.collision.compute_qp_inequalities(configuration, dt_s)
+            if not inequality.inactive:
+                rows = inequality.G
+                upper = np.concatenate([upper, inequality.h])
+                lower = np.concatenate([lower, np.full(len(inequality.h), -_UNBOUNDED)])
+        step, _, exitflag, _ = daqp.solve(hessian, linear, rows, upper, lower, np.zeros(len(upper), dtype=np.intc))
+        if exitflag <= 0:
+            raise CrossBFMError(f"IK QP has no solution (daqp exit flag {exitflag})")
+        return step / dt_s
+
+    def _iterate(self, iterations: int, dt_s: float, speed_limited: bool) -> int:
         for it in range(1, iterations + 1):
-            try:
-                velocity = mink.solve_ik(self.configuration, tasks, dt_s, "daqp", self.settings.damping, limits=limits)
-            except mink.NoSolutionFound as exc:
-                raise CrossBFMError(f"IK QP has no solution: {exc}") from exc
+            velocity = self._velocity(dt_s, speed_limited)
             self.configuration.integrate_inplace(velocity, dt_s)
             if np.max(np.abs(velocity)) * dt_s < self.settings.tolerance_rad:
                 return it
@@ -125,10 +190,10 @@ class MinkBackend:
         if self.first:
             self.first = False
             self.points.set_cost_mask(self.root_only)
-            used = self._iterate(settings.orientation_first_iterations, self.dt_s, self.position_limits)
+            used = self._iterate(settings.orientation_first_iterations, self.dt_s, False)
             self.points.set_cost_mask(None)
-            used += self._iterate(settings.first_frame_iterations, self.dt_s, self.position_limits)
+            used += self._iterate(settings.first_frame_iterations, self.dt_s, False)
         else:
             # the speed limit holds over the whole frame: each iteration gets an equal share
-            used = self._iterate(settings.max_iterations, self.dt_s / settings.max_iterations, self.all_limits)
+            used = self._iterate(settings.max_iterations, self.dt_s / settings.max_iterations, settings.velocity_limits)
         return self.configuration.q.copy(), used
