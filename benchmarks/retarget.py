@@ -58,10 +58,13 @@ METHODS: dict[str, tuple[str, IKSettings, TargetSettings]] = {
     "crossbfm-mink-per-limb": ("mink", IKSettings(), TargetSettings(bone_scales="per_limb")),
     "crossbfm-mink-no-feet": ("mink", IKSettings(), NO_FEET),
     "crossbfm-mink-collision": ("mink", IKSettings(self_collision=True), TargetSettings()),
+    "crossbfm-mink-1-iteration": ("mink", IKSettings(max_iterations=1), TargetSettings()),
 }
 """Method: (backend, IK settings, target settings)."""
 COLUMNS = (
     ("fps", "frames/s", "{:.0f}"),
+    ("fps_end_to_end", "e2e f/s", "{:.0f}"),
+    ("post_ik_share", "post/IK %", "{:.0f}"),
     ("key_body_error_mean_m", "key err cm", "{:.1f}"),
     ("key_body_error_elbow_mean_m", "elbow cm", "{:.1f}"),
     ("key_body_error_arm_tip_mean_m", "arm tip cm", "{:.1f}"),
@@ -80,7 +83,7 @@ CM_KEYS = (
     "key_body_error_mean_m", "key_body_error_elbow_mean_m", "key_body_error_arm_tip_mean_m", "lowest_point_m",
     "foot_slip_body_origin_m_s", "foot_slip_contact_point_m_s", "human_toe_slip_m_s",
 )
-PERCENT_KEYS = ("penetration_frames_share", "floating_frames_share")
+PERCENT_KEYS = ("penetration_frames_share", "floating_frames_share", "post_ik_share")
 
 
 def _with_sites(robot: RobotModel) -> tuple[object, list[tuple[str, str]]]:
@@ -170,15 +173,22 @@ def _gmr_ground(robot: RobotModel, result) -> dict[str, float]:
 
 def run_one(method: str, robot: RobotModel, human, reference: np.ndarray | None) -> dict:
     backend, settings, targets = METHODS[method]
+    started_cpu = time.process_time()
     if backend == "gmr":
         result = retarget_clip(human, robot, backend=GMRBackend(robot), targets=targets)
+        total_cpu = time.process_time() - started_cpu
         metrics = {**result.metrics, **_gmr_ground(robot, result)}
     else:
         result = retarget_clip(human, robot, backend=backend, settings=settings, targets=targets)
+        total_cpu = time.process_time() - started_cpu
         metrics = dict(result.metrics)
-    metrics["fps"] = human.num_frames / result.timings_s["ik_cpu_s"]
+    ik_cpu = result.timings_s["ik_cpu_s"]
+    metrics["fps"] = human.num_frames / ik_cpu
     metrics["fps_wall"] = human.num_frames / result.timings_s["ik_s"]
-    metrics["fps_end_to_end"] = human.num_frames / result.timings_s["total_s"]
+    metrics["fps_end_to_end"] = human.num_frames / total_cpu
+    # CPU time of the post-IK pass (absent from checkouts that did not time it) and of all but the IK, over the IK's
+    metrics["post_ik_share"] = result.timings_s.get("post_ik_cpu_s", float("nan")) / ik_cpu
+    metrics["non_ik_share"] = (total_cpu - ik_cpu) / ik_cpu
     if reference is not None:
         metrics["joint_mae_rad"] = joint_mae_rad(result.motion.joint_pos_rad, reference[:, 7:])
     return metrics
@@ -194,6 +204,8 @@ def _mean(rows: list[dict], key: str) -> float | None:
         return int(sum(values))
     if key in ("fps", "fps_wall", "fps_end_to_end"):  # frames over time, summed
         return sum(r["frames"] for r in rows) / sum(r["frames"] / r[key] for r in rows)
+    if key in ("post_ik_share", "non_ik_share"):  # time over IK time, both summed
+        return sum(r[key] * r["frames"] / r["fps"] for r in rows) / sum(r["frames"] / r["fps"] for r in rows)
     if key == "key_body_error_max_m":
         return max(values)
     return sum(r[key] * r["frames"] for r in rows if key in r) / sum(r["frames"] for r in rows if key in r)
@@ -216,7 +228,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     parser.add_argument("--frames", type=int, default=0, help="first N frames of each clip (0: whole clips)")
     parser.add_argument("--json", type=Path, help="also write every figure to this file")
+    parser.add_argument(
+        "--baseline", type=Path,
+        help="a checkout of the toolkit from before a change: first run this benchmark on it (same clips, robots, "
+        "methods), then on this one, and print the speed of both side by side",
+    )
     args = parser.parse_args(argv)
+    baseline = _run_baseline(args.baseline, argv if argv is not None else sys.argv[1:]) if args.baseline else None
 
     shared = shared_dir()
     import os
@@ -246,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
         for method, per_clip in per_method.items():
             rows = list(per_clip.values())
             agg = {key: _mean(rows, key) for key, _, _ in COLUMNS}
-            agg.update({k: _mean(rows, k) for k in ("fps_wall", "fps_end_to_end")})
+            agg.update({k: _mean(rows, k) for k in ("fps_wall", "fps_end_to_end", "non_ik_share")})
             summary.setdefault(robot_name, {})[method] = agg
             lines.append([robot_name, method] + [_cell(k, f, agg[k]) for k, _, f in COLUMNS])
         peer = summary[robot_name].get("gmr-mink")
@@ -254,17 +272,61 @@ def main(argv: list[str] | None = None) -> int:
         if peer and ours:
             slip_ratio = ours["foot_slip_contact_point_m_s"] / max(peer["foot_slip_contact_point_m_s"], 1e-9)
             toe_ratio = ours["foot_slip_contact_point_m_s"] / max(ours["human_toe_slip_m_s"], 1e-9)
-            lines.append([robot_name, "mink / gmr", f"{ours['fps'] / peer['fps']:.1f}x"] + [""] * 8
-                         + [f"{slip_ratio:.2f}x", f"{toe_ratio:.2f}x toe"] + [""] * (len(COLUMNS) - 11))
+            lines.append([robot_name, "mink / gmr", f"{ours['fps'] / peer['fps']:.1f}x",
+                          f"{ours['fps_end_to_end'] / peer['fps_end_to_end']:.1f}x"] + [""] * 9
+                         + [f"{slip_ratio:.2f}x", f"{toe_ratio:.2f}x toe"] + [""] * (len(COLUMNS) - 13))
     widths = [max(len(row[i]) for row in lines) for i in range(len(header))]
     for row in lines:
         print("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)))
     print(f"\nclips: {', '.join(args.clips)}; frames per clip: {args.frames or 'all'}; "
           f"frames/s = IK frames per CPU-second of one process")
+    if baseline is not None:
+        _print_against_baseline(baseline, summary, args.baseline)
     if args.json:
         args.json.write_text(json.dumps({"clips": args.clips, "frames": args.frames, "summary": summary,
-                                         "per_clip": results}, indent=1, sort_keys=True) + "\n")
+                                         "baseline": baseline, "per_clip": results}, indent=1, sort_keys=True) + "\n")
     return 0
+
+
+def _run_baseline(checkout: Path, argv: list[str]) -> dict:
+    """Summary of this benchmark run on ``checkout``'s toolkit (its package first on the path)."""
+    import os
+    import subprocess
+    import tempfile
+
+    kept, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg in ("--baseline", "--json"):
+            skip = True
+        elif not arg.startswith(("--baseline=", "--json=")):
+            kept.append(arg)
+    with tempfile.TemporaryDirectory() as folder:
+        out = Path(folder) / "baseline.json"
+        env = {**os.environ, "PYTHONPATH": str(checkout.resolve())}
+        subprocess.run([sys.executable, str(Path(__file__).resolve()), *kept, "--json", str(out)], env=env, check=True,
+                       stdout=subprocess.DEVNULL)
+        return json.loads(out.read_text())["summary"]
+
+
+def _print_against_baseline(baseline: dict, summary: dict, checkout: Path) -> None:
+    print(f"\nbefore = {checkout}, after = this checkout (same clips and methods, one after the other)")
+    rows = [["robot", "method", "IK f/s before", "after", "ratio", "e2e f/s before", "after", "ratio",
+             "non-IK/IK % before", "after", "post-IK/IK % after"]]
+    for robot_name, per_method in summary.items():
+        for method, after in per_method.items():
+            before = baseline.get(robot_name, {}).get(method)
+            if before is None:
+                continue
+            rows.append([robot_name, method, f"{before['fps']:.0f}", f"{after['fps']:.0f}", f"{after['fps'] / before['fps']:.2f}x",
+                         f"{before['fps_end_to_end']:.0f}", f"{after['fps_end_to_end']:.0f}",
+                         f"{after['fps_end_to_end'] / before['fps_end_to_end']:.2f}x",
+                         f"{100 * before['non_ik_share']:.0f}", f"{100 * after['non_ik_share']:.0f}",
+                         _cell("post_ik_share", "{:.0f}", after.get("post_ik_share"))])
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    for row in rows:
+        print("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,89 @@
+"""The retargeter's post-IK pass (crossbfm.retarget.poses) against the frame-by-frame computation it
+replaced: same poses, same self-contacts, same metrics, on a real clip where the robot touches itself."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from crossbfm.datasets.bvh import load_bvh
+from crossbfm.retarget.poses import bounding_volume_marks_off, clip_poses
+from crossbfm.retarget.retargeter import retarget_clip
+from crossbfm.retarget.slip import robot_foot_slip_m_s
+from crossbfm.robots import compile_robot
+
+
+def per_frame_reference(robot, qpos: np.ndarray) -> dict[str, np.ndarray]:
+    """The pass as it was: kinematics, collision (viewer marks on) and key points frame by frame."""
+    model = robot.model
+    data = mujoco.MjData(model)
+    present = robot.key_present
+    out = {
+        "geom_xpos": np.empty((len(qpos), model.ngeom, 3)),
+        "geom_xmat": np.empty((len(qpos), model.ngeom, 9)),
+        "body_xpos": np.empty((len(qpos), model.nbody, 3)),
+        "key_pos": np.full((len(qpos), 8, 3), np.nan),
+        "self_contacts": np.empty(len(qpos), dtype=np.int64),
+    }
+    for t, q in enumerate(qpos):
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_collision(model, data)
+        out["self_contacts"][t] = data.ncon
+        out["geom_xpos"][t], out["geom_xmat"][t], out["body_xpos"][t] = data.geom_xpos, data.geom_xmat, data.xpos
+        out["key_pos"][t, present] = robot.point_positions_w(data, robot.key_body_ids[present], robot.key_offsets_m[present])
+    return out
+
+
+@pytest.fixture(scope="module")
+def getting_up(lafan_dir: Path):
+    """G1 on frames 150-230 of fallAndGetUp1 (the hands meet the legs and trunk from frame ~170)."""
+    robot = compile_robot("g1")
+    human = load_bvh(lafan_dir / "fallAndGetUp1_subject1.bvh").slice_frames(150, 230)
+    return robot, human, retarget_clip(human, robot, backend="mink")
+
+
+def test_post_ik_pass_matches_the_per_frame_computation(getting_up):
+    robot, human, result = getting_up
+    qpos = result.motion.qpos
+    reference = per_frame_reference(robot, qpos)
+    assert reference["self_contacts"].sum() > 0, "the clip must make the robot touch itself for this test to mean anything"
+    poses = clip_poses(robot, qpos)
+    np.testing.assert_array_equal(poses.self_contacts, reference["self_contacts"])
+    np.testing.assert_array_equal(poses.geom_xpos, reference["geom_xpos"])
+    np.testing.assert_array_equal(poses.geom_xmat, reference["geom_xmat"])
+    present = robot.key_present
+    key = poses.points_w(robot.key_body_ids[present], robot.key_offsets_m[present])
+    np.testing.assert_allclose(key, reference["key_pos"][:, present], rtol=0, atol=1e-12)
+    # the retargeter's metrics are the reference computation's
+    assert result.metrics["self_contacts_per_frame"] == round(float(reference["self_contacts"].mean()), 6)
+    np.testing.assert_allclose(result.motion.key_body_pos_w[:, present], reference["key_pos"][:, present], atol=1e-12)
+    feet = [int(b) for b in robot.key_body_ids[[1, 5]]]
+    on_floor = np.zeros(len(qpos))  # the output motion stands on the floor
+    slip = robot_foot_slip_m_s(robot.collision, poses.geom_xpos, poses.geom_xmat, poses.body_xpos, feet, on_floor, human.dt_s)
+    assert slip == robot_foot_slip_m_s(
+        robot.collision, reference["geom_xpos"], reference["geom_xmat"], reference["body_xpos"], feet, on_floor, human.dt_s
+    )
+    assert result.timings_s["post_ik_cpu_s"] > 0
+
+
+def test_viewer_marks_are_restored_and_change_no_contact(getting_up):
+    robot, _, result = getting_up
+    model = robot.model
+    marks = model.vis.global_.bvactive
+    data = mujoco.MjData(model)
+    counts = []
+    for q in result.motion.qpos[-30:]:
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        with bounding_volume_marks_off(model):
+            mujoco.mj_collision(model, data)
+            off = data.ncon
+        mujoco.mj_collision(model, data)
+        counts.append((off, data.ncon))
+    assert model.vis.global_.bvactive == marks
+    off, on = np.array(counts).T
+    np.testing.assert_array_equal(off, on)
