@@ -367,3 +367,26 @@ def test_stage_refuses_self_collision_without_mink():
         RetargetStage()._robots(RetargetParams(robots=("g1",), backend="placo", self_collision=True))
     with pytest.raises(ConfigError, match="lock_release_s must be > 0"):
         RetargetStage()._robots(RetargetParams(robots=("g1",), lock_release_s=0.0))
+
+
+def test_mink_backend_solves_the_qp_of_mink_solve_ik(walk, g1):
+    """The backend's box-bounded daqp call gives mink.solve_ik's step with mink's joint and speed limits."""
+    import mink
+
+    from crossbfm.retarget.mink_backend import MinkBackend
+
+    targets = build_ik_targets(walk, g1, analyse_human_ground(walk, GroundSettings()))
+    settings = IKSettings()
+    backend = MinkBackend(g1, settings, walk.dt_s)
+    backend.reset(g1.standing_qpos)
+    for t in range(12):  # away from the standing pose, joints near their limits on some frames
+        backend.solve(targets.pos_w[t], targets.rot_w[t])
+    backend.points.set_targets(targets.pos_w[12], targets.rot_w[12])
+    speeds = {name: g1.config.max_joint_speed_rad_s for name in g1.joint_names}
+    dt_s = walk.dt_s / settings.max_iterations
+    for limits, speed_limited in (
+        ([mink.ConfigurationLimit(g1.model), mink.VelocityLimit(g1.model, speeds)], True),
+        ([mink.ConfigurationLimit(g1.model)], False),
+    ):
+        expected = mink.solve_ik(backend.configuration, backend.tasks, dt_s, "daqp", settings.damping, limits=limits)
+        np.testing.assert_allclose(backend._velocity(dt_s, speed_limited), expected, rtol=0, atol=1e-8)

@@ -121,15 +121,18 @@ class MinkBackend:
         self.tasks = [self.points, self.posture]
         position = mink.ConfigurationLimit(model)
         if len(position._ball_qposadr):
-            raise CrossBFMError(f"robot {robot.name!r}: the mink backend bounds hinge and slide joints only; the model has limited ball joints")
+            raise CrossBFMError(
+                f"robot {robot.name!r}: the mink backend bounds hinge and slide joints only; the model has limited ball joints"
+            )
         # step bounds [rad or m] of each dof: mink's ConfigurationLimit (gain x distance to the limit)
-        self.limited_dofs = position.indices
+        self.limited_dofs = np.asarray(position.indices, dtype=np.int64)  # empty where no joint is limited
         self.limited_qpos = model.jnt_qposadr[model.dof_jntid[self.limited_dofs]]
         self.lower_qpos, self.upper_qpos = position.lower[self.limited_qpos], position.upper[self.limited_qpos]
         self.position_gain = position.gain
         speeds = {name: robot.config.max_joint_speed_rad_s for name in robot.joint_names}
         velocity = mink.VelocityLimit(model, speeds)
-        self.speed_dofs, self.max_speed = velocity.indices, velocity.limit
+        self.speed_dofs = np.asarray(velocity.indices, dtype=np.int64)
+        self.max_speed = np.asarray(velocity.limit, dtype=np.float64)
         self.collision = (
             mink.CollisionAvoidanceLimit(
                 model,
