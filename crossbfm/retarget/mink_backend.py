@@ -119,12 +119,12 @@ class MinkBackend:
         self.posture = mink.PostureTask(model, cost=settings.posture_weight)
         self.posture.set_target(robot.standing_qpos)
         self.tasks = [self.points, self.posture]
-        position = mink.ConfigurationLimit(model)
-        if len(position._ball_qposadr):
+        if np.any((model.jnt_type == mujoco.mjtJoint.mjJNT_BALL) & (model.jnt_limited != 0)):
             raise CrossBFMError(
                 f"robot {robot.name!r}: the mink backend bounds hinge and slide joints only; the model has limited ball joints"
             )
         # step bounds [rad or m] of each dof: mink's ConfigurationLimit (gain x distance to the limit)
+        position = mink.ConfigurationLimit(model)
         self.limited_dofs = np.asarray(position.indices, dtype=np.int64)  # empty where no joint is limited
         self.limited_qpos = model.jnt_qposadr[model.dof_jntid[self.limited_dofs]]
         self.lower_qpos, self.upper_qpos = position.lower[self.limited_qpos], position.upper[self.limited_qpos]
