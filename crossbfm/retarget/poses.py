@@ -5,8 +5,9 @@ One ``mj_kinematics`` and one ``mj_collision`` per frame, each pose array copied
 numpy over all frames. Self-contacts are MuJoCo's ``ncon``.
 
 ``mj_collision`` runs with the model's ``vis.global.bvactive`` off: that viewer flag makes every
-call clear and mark the activity flags of every bounding-volume node of every mesh (G1: about
-``1e5`` nodes), which cost G1 several times the collision test itself and changes no contact.
+call clear (and mark) the activity flag of every bounding-volume node of every mesh, visual ones
+included (G1: 786,549 nodes), about 40 µs per call on G1 on the 2-core machine, against 7 µs for
+the whole test in the standing pose; it changes no contact.
 """
 
 from __future__ import annotations
