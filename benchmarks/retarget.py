@@ -1,6 +1,6 @@
 """Retargeting benchmark: frames/s per core and quality, CrossBFM (mink, placo) beside GMR's approach.
 
-    python benchmarks/retarget.py [--robots g1 t1 n1] [--clips ...] [--frames N] [--json FILE]
+    python benchmarks/retarget.py [--robots g1 t1 n1] [--clips ...] [--frames N] [--baseline DIR] [--json FILE]
 
 Needs ../shared (LAFAN1 clips, the G1 reference output and the Fourier N1 model; set
 ``CROSSBFM_SHARED`` elsewhere). Run it alone on the machine, single-threaded BLAS
@@ -19,7 +19,13 @@ stance-foot lock); it gets the per-bone scaled targets. Joint MAE is against ``g
 
 Ablations of CrossBFM's mink run, each changing one thing: ``-per-limb`` (one scale per limb
 instead of per bone: elbow / arm-tip error), ``-no-feet`` (no sole clearance, no stance lock: foot
-slip), ``-collision`` (mink's collision-avoidance limit on: self-contacts and its cost in frames/s).
+slip), ``-collision`` (mink's collision-avoidance limit on: self-contacts and its cost in frames/s),
+``-1-iteration`` (one IK iteration per frame instead of two: speed against quality).
+
+Speed columns: "frames/s" IK frames per CPU-second, "e2e f/s" frames per CPU-second of the whole
+``retarget_clip`` call (targets, IK, post-IK pass), "post/IK %" the post-IK pass's CPU time over
+the IK's. ``--baseline DIR`` runs this script first on the toolkit at ``DIR`` (a checkout from
+before a change, its package first on ``PYTHONPATH``), then here, and prints both side by side.
 Slip (a) is the foot body origin's, (b) the foot's lowest material point's, both while near the
 floor (:mod:`crossbfm.retarget.slip`); "toe" is the scaled human toe's on the same terms.
 """
