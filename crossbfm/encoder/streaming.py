@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from crossbfm.encoder.model import CrossEmbodimentEncoder, EncoderLayer, rotary_frequencies, rotary_tables, rotate
+from crossbfm.encoder.model import CrossEmbodimentEncoder, EncoderConfig, EncoderLayer, rotary_frequencies
 
 OUTPUT_BLOCK_CONTEXTS = 8
 """Sliding inference: output frames per block, in units of ``context_frames``."""
@@ -95,26 +95,50 @@ def _encode_sliding(
 class StreamingEncoder:
     """Feed canonical frames one at a time (for ``streams`` robots at once), get ``z_t`` each step.
 
-    Equal to :func:`encode_sequence` with the same ``context_frames`` on the same history. Only
-    causal encoders can stream.
+    ``weights`` picks the format of the transformer layers' matrices (96 % of the weight bytes a
+    step reads; the input projection and the head stay as the model has them):
+
+    * ``"model"``: the model's own weights (fp32 as trained, any device): equal to
+      :func:`encode_sequence` with the same ``context_frames`` on the same history;
+    * ``"fp16"``: half-precision weights, fp32 arithmetic (fbgemm), CPU only: half the bytes,
+      per-frame cosine to the ``"model"`` latents about 0.99999;
+    * ``"int8"``: int8 weights with one scale per output channel, activations quantised per step
+      (fbgemm dynamic quantisation), CPU only: a quarter of the bytes.
+
+    Every format is deterministic: the same frames give byte-identical latents. Only causal
+    encoders can stream.
     """
 
-    def __init__(self, model: CrossEmbodimentEncoder, *, context_frames: int, streams: int = 1) -> None:
+    def __init__(
+        self,
+        model: CrossEmbodimentEncoder,
+        *,
+        context_frames: int,
+        streams: int = 1,
+        weights: str = "model",
+    ) -> None:
         if not model.config.causal:
             raise ValueError("a bidirectional encoder cannot stream; train with causal=True")
         _check_context(model, context_frames)
+        if weights not in STREAM_WEIGHTS:
+            raise ValueError(f"weights={weights!r} not in {STREAM_WEIGHTS}")
+        parameter = next(model.parameters())  # the cache follows the model's device and dtype
+        if weights != "model" and (parameter.device.type != "cpu" or parameter.dtype != torch.float32):
+            raise ValueError(
+                f"weights={weights!r} needs an fp32 model on the CPU (this one is {parameter.dtype} on {parameter.device})"
+            )
         self.model = model.eval()
         self.context_frames = context_frames
         self.streams = streams
+        self.weights = weights
         cfg = model.config
-        weight = next(model.parameters())  # the cache follows the model's device and dtype
-        shape = (cfg.layers, streams, cfg.heads, context_frames, cfg.head_dim)
-        self._keys = torch.zeros(shape, device=weight.device, dtype=weight.dtype)
-        self._values = torch.zeros(shape, device=weight.device, dtype=weight.dtype)
-        # The step calls torch.nn.functional on the layers' own parameters (no module dispatch):
-        # at one token per step, call overhead is a third of the latency.
-        self._layers = [_LayerWeights(layer) for layer in model.layers]
-        self._frequencies = rotary_frequencies(cfg.head_dim, weight.device)
+        self._device, self._dtype = parameter.device, parameter.dtype
+        # keys and values of every layer: (layers, 2, streams, heads, context_frames, head_dim)
+        self._cache = torch.zeros(
+            (cfg.layers, 2, streams, cfg.heads, context_frames, cfg.head_dim), device=self._device, dtype=self._dtype
+        )
+        self._layers = [_StepLayer(layer, cfg, weights) for layer in model.layers]
+        self._frequencies = rotary_frequencies(cfg.head_dim).numpy()  # float64 [rad / frame]
         self.frames_seen = 0
 
     def reset(self) -> None:
@@ -124,45 +148,91 @@ class StreamingEncoder:
     @torch.inference_mode()
     def step(self, frame: np.ndarray | torch.Tensor) -> np.ndarray:
         """One frame ``(streams, 163)`` (or ``(163,)`` with one stream) -> latents ``(streams, 256)``."""
-        x = torch.as_tensor(frame, device=self._keys.device).to(self._keys.dtype).reshape(self.streams, -1)
-        cfg = self.model.config
-        streams, width = self.streams, cfg.hidden
-        split = (streams, 3, cfg.heads, 1, cfg.head_dim)
-        embed = self.model.input_proj
-        hidden = F.linear(x, embed.weight, embed.bias)  # (S, H)
-        rotary = None
+        cfg, model, streams = self.model.config, self.model, self.streams
+        x = torch.as_tensor(frame, device=self._device, dtype=self._dtype).reshape(streams, -1)
+        hidden = F.linear(x, model.input_proj.weight, model.input_proj.bias)  # (S, H)
+        rotation = None
         if cfg.slides:
             slot, keys = self.frames_seen % self.context_frames, min(self.frames_seen + 1, self.context_frames)
-            position = torch.tensor([self.frames_seen], device=x.device)
-            rotary = rotary_tables(position, self._frequencies)
+            # e^{i * angle} of each rotary pair, the angle formed in float64 (exact for any stream length)
+            turn = np.exp(1j * (self.frames_seen * self._frequencies)).astype(np.complex64)
+            rotation = torch.from_numpy(turn).to(self._device, _complex(self._dtype))
         else:  # restart the context every context_frames frames
             slot = keys = self.frames_seen % self.context_frames
             keys += 1
-            hidden = hidden + self.model.positional_encoding[slot]
-        for w, cached_k, cached_v in zip(self._layers, self._keys, self._values, strict=True):
-            qkv = F.linear(F.layer_norm(hidden, (width,), *w.norm1, w.eps), *w.qkv).view(split)
-            if rotary is None:
-                q, k, v = qkv.unbind(1)
-            else:  # queries and keys rotated in one call
-                (q, k), v = rotate(qkv[:, :2], *rotary).unbind(1), qkv[:, 2]
-            cached_k[:, :, slot : slot + 1] = k  # (S, heads, 1, head_dim)
-            cached_v[:, :, slot : slot + 1] = v
-            mixed = F.scaled_dot_product_attention(q, cached_k[:, :, :keys], cached_v[:, :, :keys])
-            hidden = hidden + F.linear(mixed.view(streams, width), *w.out)
-            inner = F.gelu(F.linear(F.layer_norm(hidden, (width,), *w.norm2, w.eps), *w.ff1))
-            hidden = hidden + F.linear(inner, *w.ff2)
+            hidden += model.positional_encoding[slot]
+        split = (streams, 3, cfg.heads, cfg.head_dim)
+        for layer, cache in zip(self._layers, self._cache, strict=True):
+            qkv = layer.qkv(F.layer_norm(hidden, (cfg.hidden,), eps=layer.eps)).view(split)
+            if rotation is not None:  # queries and keys at once: their pairs are interleaved (see _StepLayer)
+                torch.view_as_complex(qkv[:, :2].unflatten(-1, (-1, 2))).mul_(rotation)
+            cache[:, :, :, slot] = qkv[:, 1:].transpose(0, 1)
+            keys_values = cache[:, :, :, :keys]
+            mixed = F.scaled_dot_product_attention(qkv[:, 0, :, None], *keys_values, scale=1.0)  # q pre-scaled
+            hidden += layer.out(mixed.view(streams, cfg.hidden))
+            hidden += layer.ff2(F.gelu(layer.ff1(F.layer_norm(hidden, (cfg.hidden,), eps=layer.eps))))
         self.frames_seen += 1
-        return self.model.readout(hidden).float().cpu().numpy()
+        return model.readout(hidden).float().cpu().numpy()
 
 
-class _LayerWeights:
-    """One :class:`EncoderLayer`'s parameters as ``(weight, bias)`` pairs (read once, not per step)."""
+STREAM_WEIGHTS = ("model", "fp16", "int8")
+"""Weight formats of :class:`StreamingEncoder`'s layers."""
 
-    def __init__(self, layer: EncoderLayer) -> None:
-        self.norm1 = (layer.norm1.weight, layer.norm1.bias)
-        self.qkv = (layer.qkv.weight, layer.qkv.bias)
-        self.out = (layer.out.weight, layer.out.bias)
-        self.norm2 = (layer.norm2.weight, layer.norm2.bias)
-        self.ff1 = (layer.ff1.weight, layer.ff1.bias)
-        self.ff2 = (layer.ff2.weight, layer.ff2.bias)
+
+def _complex(dtype: torch.dtype) -> torch.dtype:
+    return {torch.float16: torch.complex32, torch.float32: torch.complex64, torch.float64: torch.complex128}[dtype]
+
+
+class _StepLayer:
+    """One :class:`EncoderLayer` rearranged for a one-token step (the same function of its input).
+
+    * Each LayerNorm's scale and shift are folded into the linear map after it (the step's
+      LayerNorms have no affine part).
+    * The attention scale ``1 / sqrt(head_dim)`` is folded into the query rows.
+    * The query and key rows of each head are reordered so that rotary pair ``j`` (channels ``j``
+      and ``j + head_dim / 2``) lies in channels ``2j, 2j + 1``: one complex multiply rotates
+      them. Scores are unchanged (queries and keys are permuted alike); values keep their order.
+    """
+
+    def __init__(self, layer: EncoderLayer, config: EncoderConfig, weights: str) -> None:
+        half = config.head_dim // 2
+        pairs = torch.stack((torch.arange(half), torch.arange(half) + half), dim=1).flatten()
+        heads = (torch.arange(config.heads)[:, None] * config.head_dim + pairs).flatten()
+        hidden = config.hidden
+        rows = torch.cat((heads, hidden + heads, torch.arange(2 * hidden, 3 * hidden)))
+        qkv_weight, qkv_bias = _fold_norm(layer.norm1, layer.qkv)
+        scale = torch.ones(3 * hidden, dtype=torch.float64)
+        scale[:hidden] = config.head_dim**-0.5
+        self.qkv = _Linear(qkv_weight[rows] * scale[:, None], qkv_bias[rows] * scale, weights, layer.qkv.weight)
+        self.out = _Linear(layer.out.weight.double(), layer.out.bias.double(), weights, layer.out.weight)
+        self.ff1 = _Linear(*_fold_norm(layer.norm2, layer.ff1), weights, layer.ff1.weight)
+        self.ff2 = _Linear(layer.ff2.weight.double(), layer.ff2.bias.double(), weights, layer.ff2.weight)
         self.eps = layer.norm1.eps
+        if layer.norm2.eps != self.eps:
+            raise ValueError("the step assumes one LayerNorm eps per layer")
+
+
+def _fold_norm(norm: torch.nn.LayerNorm, linear: torch.nn.Linear) -> tuple[torch.Tensor, torch.Tensor]:
+    """``W (n * g + b) + c = (W g) n + (W b + c)``: the float64 weight and bias after folding."""
+    weight = linear.weight.double()
+    return weight * norm.weight.double(), linear.bias.double() + weight @ norm.bias.double()
+
+
+class _Linear:
+    """``y = x W^T + b`` with ``W`` kept as the model's dtype, fp16 or per-channel int8 (fbgemm)."""
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor, weights: str, like: torch.Tensor) -> None:
+        weight, bias = weight.to(like), bias.to(like)
+        if weights == "model":
+            self._op, self._args = F.linear, (weight, bias)
+        elif weights == "fp16":
+            self._op, self._args = torch.ops.quantized.linear_dynamic_fp16, (torch.ops.quantized.linear_prepack_fp16(weight, bias),)
+        else:
+            scales = weight.abs().amax(dim=1).clamp_min(1e-12).double() / 127
+            zero = torch.zeros(len(scales), dtype=torch.long)
+            quantised = torch.quantize_per_channel(weight, scales, zero, 0, torch.qint8)
+            # reduce_range: 7-bit activations, which fbgemm's int16 accumulation needs without VNNI
+            self._op, self._args = torch.ops.quantized.linear_dynamic, (torch.ops.quantized.linear_prepack(quantised, bias), True)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return self._op(x, *self._args)
