@@ -18,6 +18,8 @@ costs one token through the trunk plus attention over at most ``context_frames``
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from torch.nn import functional as F
@@ -95,96 +97,63 @@ def _encode_sliding(
 class StreamingEncoder:
     """Feed canonical frames one at a time (for ``streams`` robots at once), get ``z_t`` each step.
 
-    ``weights`` picks the format of the transformer layers' matrices (96 % of the weight bytes a
-    step reads; the input projection and the head stay as the model has them):
+    Two kernels run the same rearranged layers (:class:`_FoldedLayer`), both deterministic (the
+    same frames give byte-identical latents):
 
-    * ``"model"``: the model's own weights (fp32 as trained, any device): equal to
-      :func:`encode_sequence` with the same ``context_frames`` on the same history;
-    * ``"fp16"``: half-precision weights, fp32 arithmetic (fbgemm), CPU only: half the bytes,
-      per-frame cosine to the ``"model"`` latents about 0.99999;
-    * ``"int8"``: int8 weights with one scale per output channel, activations quantised per step
-      (fbgemm dynamic quantisation), CPU only: a quarter of the bytes.
+    * ``fast=False``: torch, on the model's device and dtype; equal to :func:`encode_sequence`
+      with the same ``context_frames`` on the same history.
+    * ``fast=True`` (CPU, fp32 models): the same step in numpy and OpenBLAS, within about 1e-5
+      of the torch kernel. At one token per step the work is 18 small matrix-vector products and
+      about 25 elementwise operators per layer, so the cost of calling an operator, not the
+      arithmetic, sets the latency: numpy's is a third of torch's. OpenBLAS may use several
+      threads; ``OPENBLAS_NUM_THREADS=1`` (set before numpy is imported) keeps it on one core.
 
-    Every format is deterministic: the same frames give byte-identical latents. Only causal
-    encoders can stream.
+    Only causal encoders can stream.
     """
 
     def __init__(
-        self,
-        model: CrossEmbodimentEncoder,
-        *,
-        context_frames: int,
-        streams: int = 1,
-        weights: str = "model",
+        self, model: CrossEmbodimentEncoder, *, context_frames: int, streams: int = 1, fast: bool = False
     ) -> None:
         if not model.config.causal:
             raise ValueError("a bidirectional encoder cannot stream; train with causal=True")
         _check_context(model, context_frames)
-        if weights not in STREAM_WEIGHTS:
-            raise ValueError(f"weights={weights!r} not in {STREAM_WEIGHTS}")
-        parameter = next(model.parameters())  # the cache follows the model's device and dtype
-        if weights != "model" and (parameter.device.type != "cpu" or parameter.dtype != torch.float32):
+        parameter = next(model.parameters())
+        if fast and (parameter.device.type != "cpu" or parameter.dtype != torch.float32):
             raise ValueError(
-                f"weights={weights!r} needs an fp32 model on the CPU (this one is {parameter.dtype} on {parameter.device})"
+                f"fast=True needs an fp32 model on the CPU (this one is {parameter.dtype} on {parameter.device})"
             )
         self.model = model.eval()
         self.context_frames = context_frames
         self.streams = streams
-        self.weights = weights
-        cfg = model.config
-        self._device, self._dtype = parameter.device, parameter.dtype
-        # keys and values of every layer: (layers, 2, streams, heads, context_frames, head_dim)
-        self._cache = torch.zeros(
-            (cfg.layers, 2, streams, cfg.heads, context_frames, cfg.head_dim), device=self._device, dtype=self._dtype
-        )
-        self._layers = [_StepLayer(layer, cfg, weights) for layer in model.layers]
-        self._frequencies = rotary_frequencies(cfg.head_dim).numpy()  # float64 [rad / frame]
+        self.fast = fast
+        layers = [_FoldedLayer(layer, model.config) for layer in model.layers]
+        kernel = _NumpyStep if fast else _TorchStep
+        self._kernel = kernel(model, layers, context_frames, streams)
+        self._frequencies = rotary_frequencies(model.config.head_dim).numpy()  # float64 [rad / frame]
         self.frames_seen = 0
 
     def reset(self) -> None:
         """Forget the history (a new clip)."""
         self.frames_seen = 0
 
-    @torch.inference_mode()
     def step(self, frame: np.ndarray | torch.Tensor) -> np.ndarray:
         """One frame ``(streams, 163)`` (or ``(163,)`` with one stream) -> latents ``(streams, 256)``."""
-        cfg, model, streams = self.model.config, self.model, self.streams
-        x = torch.as_tensor(frame, device=self._device, dtype=self._dtype).reshape(streams, -1)
-        hidden = F.linear(x, model.input_proj.weight, model.input_proj.bias)  # (S, H)
-        rotation = None
-        if cfg.slides:
+        if self.model.config.slides:
             slot, keys = self.frames_seen % self.context_frames, min(self.frames_seen + 1, self.context_frames)
             # e^{i * angle} of each rotary pair, the angle formed in float64 (exact for any stream length)
-            turn = np.exp(1j * (self.frames_seen * self._frequencies)).astype(np.complex64)
-            rotation = torch.from_numpy(turn).to(self._device, _complex(self._dtype))
+            rotation = np.exp(1j * (self.frames_seen * self._frequencies)).astype(np.complex64)
         else:  # restart the context every context_frames frames
             slot = keys = self.frames_seen % self.context_frames
             keys += 1
-            hidden += model.positional_encoding[slot]
-        split = (streams, 3, cfg.heads, cfg.head_dim)
-        for layer, cache in zip(self._layers, self._cache, strict=True):
-            qkv = layer.qkv(F.layer_norm(hidden, (cfg.hidden,), eps=layer.eps)).view(split)
-            if rotation is not None:  # queries and keys at once: their pairs are interleaved (see _StepLayer)
-                torch.view_as_complex(qkv[:, :2].unflatten(-1, (-1, 2))).mul_(rotation)
-            cache[:, :, :, slot] = qkv[:, 1:].transpose(0, 1)
-            keys_values = cache[:, :, :, :keys]
-            mixed = F.scaled_dot_product_attention(qkv[:, 0, :, None], *keys_values, scale=1.0)  # q pre-scaled
-            hidden += layer.out(mixed.view(streams, cfg.hidden))
-            hidden += layer.ff2(F.gelu(layer.ff1(F.layer_norm(hidden, (cfg.hidden,), eps=layer.eps))))
+            rotation = None
+        latents = self._kernel(frame, slot, keys, rotation)
         self.frames_seen += 1
-        return model.readout(hidden).float().cpu().numpy()
+        return latents
 
 
-STREAM_WEIGHTS = ("model", "fp16", "int8")
-"""Weight formats of :class:`StreamingEncoder`'s layers."""
-
-
-def _complex(dtype: torch.dtype) -> torch.dtype:
-    return {torch.float16: torch.complex32, torch.float32: torch.complex64, torch.float64: torch.complex128}[dtype]
-
-
-class _StepLayer:
-    """One :class:`EncoderLayer` rearranged for a one-token step (the same function of its input).
+class _FoldedLayer:
+    """One :class:`EncoderLayer` rearranged for a one-token step (the same function of its input),
+    as float64 ``(weight, bias)`` pairs.
 
     * Each LayerNorm's scale and shift are folded into the linear map after it (the step's
       LayerNorms have no affine part).
@@ -194,45 +163,166 @@ class _StepLayer:
       them. Scores are unchanged (queries and keys are permuted alike); values keep their order.
     """
 
-    def __init__(self, layer: EncoderLayer, config: EncoderConfig, weights: str) -> None:
-        half = config.head_dim // 2
+    def __init__(self, layer: EncoderLayer, config: EncoderConfig) -> None:
+        if layer.norm2.eps != layer.norm1.eps:
+            raise ValueError("the step assumes one LayerNorm eps per layer")
+        half, hidden = config.head_dim // 2, config.hidden
         pairs = torch.stack((torch.arange(half), torch.arange(half) + half), dim=1).flatten()
         heads = (torch.arange(config.heads)[:, None] * config.head_dim + pairs).flatten()
-        hidden = config.hidden
         rows = torch.cat((heads, hidden + heads, torch.arange(2 * hidden, 3 * hidden)))
-        qkv_weight, qkv_bias = _fold_norm(layer.norm1, layer.qkv)
         scale = torch.ones(3 * hidden, dtype=torch.float64)
         scale[:hidden] = config.head_dim**-0.5
-        self.qkv = _Linear(qkv_weight[rows] * scale[:, None], qkv_bias[rows] * scale, weights, layer.qkv.weight)
-        self.out = _Linear(layer.out.weight.double(), layer.out.bias.double(), weights, layer.out.weight)
-        self.ff1 = _Linear(*_fold_norm(layer.norm2, layer.ff1), weights, layer.ff1.weight)
-        self.ff2 = _Linear(layer.ff2.weight.double(), layer.ff2.bias.double(), weights, layer.ff2.weight)
+        weight, bias = _fold_norm(layer.norm1, layer.qkv)
+        self.qkv = (weight[rows] * scale[:, None], bias[rows] * scale)
+        self.out = (layer.out.weight.detach().double(), layer.out.bias.detach().double())
+        self.ff1 = _fold_norm(layer.norm2, layer.ff1)
+        self.ff2 = (layer.ff2.weight.detach().double(), layer.ff2.bias.detach().double())
         self.eps = layer.norm1.eps
-        if layer.norm2.eps != self.eps:
-            raise ValueError("the step assumes one LayerNorm eps per layer")
 
 
 def _fold_norm(norm: torch.nn.LayerNorm, linear: torch.nn.Linear) -> tuple[torch.Tensor, torch.Tensor]:
     """``W (n * g + b) + c = (W g) n + (W b + c)``: the float64 weight and bias after folding."""
-    weight = linear.weight.double()
-    return weight * norm.weight.double(), linear.bias.double() + weight @ norm.bias.double()
+    weight = linear.weight.detach().double()
+    return weight * norm.weight.detach().double(), linear.bias.detach().double() + weight @ norm.bias.detach().double()
 
 
-class _Linear:
-    """``y = x W^T + b`` with ``W`` kept as the model's dtype, fp16 or per-channel int8 (fbgemm)."""
+class _TorchStep:
+    """The step in torch on the model's device and dtype, with a ``(layers, 2, streams, heads,
+    context_frames, head_dim)`` key/value cache."""
 
-    def __init__(self, weight: torch.Tensor, bias: torch.Tensor, weights: str, like: torch.Tensor) -> None:
-        weight, bias = weight.to(like), bias.to(like)
-        if weights == "model":
-            self._op, self._args = F.linear, (weight, bias)
-        elif weights == "fp16":
-            self._op, self._args = torch.ops.quantized.linear_dynamic_fp16, (torch.ops.quantized.linear_prepack_fp16(weight, bias),)
+    def __init__(
+        self, model: CrossEmbodimentEncoder, layers: list[_FoldedLayer], context_frames: int, streams: int
+    ) -> None:
+        cfg = model.config
+        parameter = next(model.parameters())
+        self._model, self._like = model, parameter
+        self._layers = [
+            (*(tensor.to(parameter) for pair in (f.qkv, f.out, f.ff1, f.ff2) for tensor in pair), f.eps) for f in layers
+        ]
+        shape = (cfg.layers, 2, streams, cfg.heads, context_frames, cfg.head_dim)
+        self._cache = torch.zeros(shape, device=parameter.device, dtype=parameter.dtype)
+        self._complex = {torch.float16: torch.complex32, torch.float32: torch.complex64}.get(
+            parameter.dtype, torch.complex128
+        )
+
+    @torch.inference_mode()
+    def __call__(
+        self, frame: np.ndarray | torch.Tensor, slot: int, keys: int, rotation: np.ndarray | None
+    ) -> np.ndarray:
+        model, cache, like = self._model, self._cache, self._like
+        cfg = model.config
+        streams, width = cache.shape[2], cfg.hidden
+        x = torch.as_tensor(frame, device=like.device, dtype=like.dtype).reshape(streams, -1)
+        hidden = F.linear(x, model.input_proj.weight, model.input_proj.bias)  # (S, H)
+        if rotation is None:
+            hidden += model.positional_encoding[slot]
         else:
-            scales = weight.abs().amax(dim=1).clamp_min(1e-12).double() / 127
-            zero = torch.zeros(len(scales), dtype=torch.long)
-            quantised = torch.quantize_per_channel(weight, scales, zero, 0, torch.qint8)
-            # reduce_range: 7-bit activations, which fbgemm's int16 accumulation needs without VNNI
-            self._op, self._args = torch.ops.quantized.linear_dynamic, (torch.ops.quantized.linear_prepack(quantised, bias), True)
+            turn = torch.from_numpy(rotation).to(like.device, self._complex)
+        split = (streams, 3, cfg.heads, cfg.head_dim)
+        for (qkv_w, qkv_b, out_w, out_b, ff1_w, ff1_b, ff2_w, ff2_b, eps), layer_cache in zip(
+            self._layers, cache, strict=True
+        ):
+            qkv = F.linear(F.layer_norm(hidden, (width,), eps=eps), qkv_w, qkv_b).view(split)
+            if rotation is not None:  # queries and keys at once: their pairs are interleaved
+                torch.view_as_complex(qkv[:, :2].unflatten(-1, (-1, 2))).mul_(turn)
+            layer_cache[:, :, :, slot] = qkv[:, 1:].transpose(0, 1)
+            past_keys, past_values = layer_cache[:, :, :, :keys]
+            mixed = F.scaled_dot_product_attention(qkv[:, 0, :, None], past_keys, past_values, scale=1.0)
+            hidden += F.linear(mixed.view(streams, width), out_w, out_b)
+            inner = F.gelu(F.linear(F.layer_norm(hidden, (width,), eps=eps), ff1_w, ff1_b))
+            hidden += F.linear(inner, ff2_w, ff2_b)
+        return model.readout(hidden).float().cpu().numpy()
 
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        return self._op(x, *self._args)
+
+class _NumpyStep:
+    """The step in numpy (float32, CPU), with a ``(layers, streams, 2, heads, context_frames,
+    head_dim)`` key/value cache.
+
+    Matrices are stored transposed, ``(in, out)``, for ``x @ W``. Besides :class:`_FoldedLayer`'s
+    rearrangement, the final LayerNorm is folded into the head, and GELU is computed as
+    ``g(t) = t (1 + erf t)`` with ``t = u / sqrt(2)``: ``gelu(u) = g(t) / sqrt(2)``, the two
+    factors folded into the feed-forward matrices.
+    """
+
+    def __init__(
+        self, model: CrossEmbodimentEncoder, layers: list[_FoldedLayer], context_frames: int, streams: int
+    ) -> None:
+        from scipy.special import erf
+
+        cfg = model.config
+        self._erf, self._config = erf, cfg
+        root_half = math.sqrt(0.5)
+        self._layers = [
+            (
+                *_matrix(*f.qkv),
+                *_matrix(*f.out),
+                *_matrix(f.ff1[0] * root_half, f.ff1[1] * root_half),
+                *_matrix(f.ff2[0] * root_half, f.ff2[1]),
+                f.eps,
+            )
+            for f in layers
+        ]
+        self._input = _matrix(model.input_proj.weight.detach().double(), model.input_proj.bias.detach().double())
+        self._head = (*_matrix(*_fold_norm(model.output_norm, model.head)), model.output_norm.eps)
+        self._positions = None
+        if not cfg.slides:
+            self._positions = model.positional_encoding[:context_frames].numpy()
+        self._mean = np.full((cfg.hidden, 1), 1.0 / cfg.hidden, np.float32)  # x @ mean: the mean over channels
+        self._cache = np.zeros((cfg.layers, streams, 2, cfg.heads, context_frames, cfg.head_dim), np.float32)
+
+    def _normalise(self, x: np.ndarray, eps: float) -> np.ndarray:
+        """LayerNorm without affine over the last axis of ``(S, H)``."""
+        centred = x - x @ self._mean
+        spread = (centred * centred) @ self._mean
+        spread += eps
+        np.sqrt(spread, out=spread)
+        centred /= spread
+        return centred
+
+    def __call__(
+        self, frame: np.ndarray | torch.Tensor, slot: int, keys: int, rotation: np.ndarray | None
+    ) -> np.ndarray:
+        cfg, cache = self._config, self._cache
+        streams, heads, head_dim, width = cache.shape[1], cfg.heads, cfg.head_dim, cfg.hidden
+        frame = frame.numpy() if isinstance(frame, torch.Tensor) else frame
+        x = np.asarray(frame, np.float32).reshape(streams, -1)
+        hidden = x @ self._input[0]
+        hidden += self._input[1]
+        if rotation is None:
+            hidden += self._positions[slot]
+        for (qkv_w, qkv_b, out_w, out_b, ff1_w, ff1_b, ff2_w, ff2_b, eps), layer_cache in zip(
+            self._layers, cache, strict=True
+        ):
+            qkv = self._normalise(hidden, eps) @ qkv_w
+            qkv += qkv_b
+            if rotation is not None:  # queries and keys at once: their pairs are interleaved
+                pairs = qkv[:, : 2 * width].view(np.complex64).reshape(streams, 2 * heads, head_dim // 2)
+                pairs *= rotation
+            qkv = qkv.reshape(streams, 3, heads, head_dim)
+            layer_cache[:, :, :, slot] = qkv[:, 1:]
+            scores = qkv[:, 0, :, None] @ layer_cache[:, 0, :, :keys].swapaxes(-1, -2)  # (S, heads, 1, keys)
+            scores -= np.maximum.reduce(scores, axis=-1, keepdims=True)
+            np.exp(scores, out=scores)
+            scores /= np.add.reduce(scores, axis=-1, keepdims=True)
+            mixed = (scores @ layer_cache[:, 1, :, :keys]).reshape(streams, width) @ out_w
+            mixed += out_b
+            hidden += mixed
+            inner = self._normalise(hidden, eps) @ ff1_w
+            inner += ff1_b
+            gated = self._erf(inner)
+            gated += 1.0
+            gated *= inner
+            mixed = gated @ ff2_w
+            mixed += ff2_b
+            hidden += mixed
+        head_w, head_b, head_eps = self._head
+        latents = self._normalise(hidden, head_eps) @ head_w
+        latents += head_b
+        length = np.sqrt(np.add.reduce(latents * latents, axis=-1, keepdims=True))
+        latents *= cfg.radius / np.maximum(length, cfg.sphere_eps)
+        return latents
+
+
+def _matrix(weight: torch.Tensor, bias: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """A linear map as float32 numpy ``(W^T, b)``, ``W^T`` contiguous ``(in, out)``."""
+    return np.ascontiguousarray(weight.detach().T.float().numpy()), bias.detach().float().numpy()
