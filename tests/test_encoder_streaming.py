@@ -79,3 +79,29 @@ def test_batch_encoding_does_not_depend_on_how_chunks_are_grouped(positions, rot
 def test_bidirectional_encoder_cannot_stream():
     with pytest.raises(ValueError, match="bidirectional"):
         StreamingEncoder(CrossEmbodimentEncoder(EncoderConfig(hidden=16, heads=2, causal=False)), context_frames=8)
+
+
+@pytest.mark.parametrize("positions", ["rotary", "absolute"])
+def test_fast_stream_matches_the_torch_stream_and_batch_and_repeats_byte_for_byte(positions, rotary, absolute):
+    model = rotary if positions == "rotary" else absolute
+    frames = 40  # past the cache's length: 2 restarts or 24 slides at context 16
+    clips = np.random.default_rng(2).normal(size=(2, frames, 163)).astype(np.float32)
+    reference = StreamingEncoder(model, context_frames=16, streams=2)
+    fast = StreamingEncoder(model, context_frames=16, streams=2, fast=True)
+    expected = np.stack([reference.step(clips[:, t]) for t in range(frames)], axis=1)
+    online = np.stack([fast.step(clips[:, t]) for t in range(frames)], axis=1)
+    assert online.dtype == np.float32 and online.shape == (2, frames, 256)
+    cosine = (online * expected).sum(-1) / (np.linalg.norm(online, axis=-1) * np.linalg.norm(expected, axis=-1))
+    assert cosine.min() >= 0.999
+    np.testing.assert_allclose(online, expected, atol=1e-4, rtol=0)
+    batch = encode_sequence(model, clips[1], context_frames=16)
+    np.testing.assert_allclose(online[1], batch, atol=2e-4, rtol=0)
+    fast.reset()  # the same frames again: byte-identical latents
+    again = np.stack([fast.step(torch.from_numpy(clips[:, t])) for t in range(frames)], axis=1)
+    assert again.tobytes() == online.tobytes()
+
+
+def test_fast_stream_needs_an_fp32_cpu_model():
+    model = CrossEmbodimentEncoder(EncoderConfig(hidden=16, heads=2)).double()
+    with pytest.raises(ValueError, match="fast=True needs an fp32 model on the CPU"):
+        StreamingEncoder(model, context_frames=8, fast=True)
