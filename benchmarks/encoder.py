@@ -1,6 +1,7 @@
 """Encoder benchmark: training throughput, model FLOPs utilisation, streaming latency, paper budget, context.
 
-    python benchmarks/encoder.py [--robots 3] [--steps 6] [--workspace WS [--epochs 20]] [--json FILE]
+    python benchmarks/encoder.py [--robots 3] [--steps 6] [--workspace WS [--epochs 20]] [--stream-workspace WS]
+        [--json FILE]
 
 * training throughput: optimisation steps of the paper's batch (22 windows x R robots x 64 frames,
   H = 256) on the synthetic corpus, reported as windows/s (window indices) and robot-windows/s;
@@ -9,7 +10,12 @@
   machine's own measured fp32 matmul FLOP/s on the same device and threads;
 * streaming latency per frame on one CPU core (issue 18 target < 0.5 ms), one stream and R
   streams at once, for the sliding rotary encoder (after) and the restarting absolute one (before),
-  timed in CPU time of the stepping thread (robust to other load on a shared machine);
+  each with the torch kernel and the fast one (``StreamingEncoder(fast=True)``, numpy), in one run
+  and alternating, timed in CPU time of the stepping thread (robust to other load on a shared
+  machine; numpy's OpenBLAS is held to this thread);
+* with ``--stream-workspace`` (a workspace built by ``pipeline run --until encoder``): its unified
+  encoder streamed over the validation clips with both kernels: alignment of each and the
+  per-frame cosine between them (the fast kernel's accuracy target: |alignment difference| <= 0.001);
 * with ``--workspace`` (a workspace built by ``pipeline run --until label`` on the embedded
   default): the unified encoder trained ``--epochs`` epochs (the stage's defaults otherwise) with
   absolute positions and restarting context (before) and with rotary positions and a sliding
@@ -20,6 +26,10 @@
 """
 
 from __future__ import annotations
+
+import os
+
+os.environ["OPENBLAS_NUM_THREADS"] = "1"  # before numpy loads OpenBLAS: the fast stream on one core
 
 import argparse
 import dataclasses
@@ -41,6 +51,9 @@ from crossbfm.encoder.train import TrainConfig, resolve_device, train_epoch
 LAFAN_FRAMES = 496_672
 PAPER_EPOCHS = 400
 STREAM_TARGET_MS = 0.5
+ISSUE_FP32_MS = 1.1
+"""Issue 18's fp32 streaming step on a calm 2-core machine; the target is the ratio to it here."""
+STREAM_TARGET_RATIO = STREAM_TARGET_MS / ISSUE_FP32_MS
 
 
 def forward_flops_per_window(config: EncoderConfig, frames: int) -> float:
@@ -88,23 +101,82 @@ def training_step_s(robots: int, steps: int, device: torch.device, model_config:
     return (time.perf_counter() - start) / len(batches[1:])
 
 
-def streaming_ms(streams: int, positions: str = "rotary", frames: int = 512) -> tuple[float, float]:
-    """Median and 90th-percentile CPU milliseconds per step on one thread."""
+def streaming_ms(streams: int, positions: str = "rotary", frames: int = 512, rounds: int = 4) -> dict[str, dict]:
+    """Median and 90th-percentile CPU milliseconds per step on one thread, torch and fast kernels.
+
+    The two kernels step in alternating rounds of ``frames`` frames after a full cache, so a
+    change of load on the machine falls on both; ``ratio`` is fast / torch.
+    """
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     torch.manual_seed(0)
     model = CrossEmbodimentEncoder(EncoderConfig(positions=positions))
-    encoder = StreamingEncoder(model, context_frames=64, streams=streams)
     x = np.random.default_rng(0).normal(size=(frames + 64, streams, 163)).astype(np.float32)
-    for frame in x[:64]:
-        encoder.step(frame)
-    times = []
-    for frame in x[64:]:
-        start = time.thread_time()
-        encoder.step(frame)
-        times.append(time.thread_time() - start)
+    kernels = {"torch": False, "fast": True}
+    encoders = {
+        name: StreamingEncoder(model, context_frames=64, streams=streams, fast=fast) for name, fast in kernels.items()
+    }
+    times: dict[str, list[float]] = {name: [] for name in kernels}
+    for _ in range(rounds):
+        for name, encoder in encoders.items():
+            encoder.reset()
+            for frame in x[:64]:
+                encoder.step(frame)
+            for frame in x[64:]:
+                start = time.thread_time()
+                encoder.step(frame)
+                times[name].append(time.thread_time() - start)
     torch.set_num_threads(threads)
-    return 1e3 * float(np.median(times)), 1e3 * float(np.percentile(times, 90))
+    out = {
+        name: {"ms": 1e3 * float(np.median(t)), "ms_p90": 1e3 * float(np.percentile(t, 90))}
+        for name, t in times.items()
+    }
+    out["ratio"] = out["fast"]["ms"] / out["torch"]["ms"]
+    return out
+
+
+def fast_stream_alignment(workspace: Path) -> dict[str, float]:
+    """The workspace's unified encoder streamed over its validation clips, torch vs fast kernel."""
+    from crossbfm.encoder.checkpoint import load_encoder
+    from crossbfm.pipeline.stage import StageContext
+    from crossbfm.pipeline.store import Store
+    from crossbfm.stages.encoder import EncoderParams, load_corpus
+
+    inputs = latest_entries(Store(workspace), ("ingest", "align", "label", "encoder"))
+    encoder_entry = inputs["encoder"]
+    model = load_encoder(encoder_entry.unit_dir("unified") / "encoder.safetensors")
+    robots = sorted({n.rpartition("__")[2] for n in inputs["align"].unit_names})
+    corpus, _ = load_corpus(StageContext(params=EncoderParams(), inputs=inputs, workspace=workspace), robots)
+    return stream_kernels_on_validation(model, corpus, robots, int(encoder_entry.params["context_frames"]))
+
+
+def stream_kernels_on_validation(model, corpus, robots: list[str], context_frames: int) -> dict[str, float]:
+    """Every validation clip streamed (all robots at once) by the torch and the fast kernel, one thread:
+    each one's alignment (mean cosine to z*), the per-frame cosine between them."""
+    from crossbfm.encoder.metrics import row_cosines
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    latents: dict[bool, list[np.ndarray]] = {False: [], True: []}
+    labels = []
+    for clip in corpus.validation_clips:
+        streams = np.stack([corpus.features[robot][clip] for robot in robots], axis=1)  # (T, robots, 163)
+        for fast in latents:
+            encoder = StreamingEncoder(model, context_frames=context_frames, streams=len(robots), fast=fast)
+            latents[fast].append(np.concatenate([encoder.step(frame) for frame in streams]))  # (T * robots, 256)
+        labels.append(np.repeat(corpus.labels[clip], len(robots), axis=0))
+    torch.set_num_threads(threads)
+    reference, fast_latents, targets = (np.concatenate(v) for v in (latents[False], latents[True], labels))
+    between = row_cosines(fast_latents, reference)
+    return {
+        "frames": len(targets) // len(robots),
+        "robots": len(robots),
+        "alignment_torch": float(np.mean(row_cosines(reference, targets))),
+        "alignment_fast": float(np.mean(row_cosines(fast_latents, targets))),
+        "cosine_fast_torch_mean": float(np.mean(between)),
+        "cosine_fast_torch_min": float(np.min(between)),
+        "max_abs_difference": float(np.abs(fast_latents - reference).max()),
+    }
 
 
 def latest_entries(store, stages: tuple[str, ...]) -> dict:
@@ -193,59 +265,78 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=6)
     parser.add_argument("--workspace", type=Path, default=None, help="built default workspace: context before/after")
     parser.add_argument("--epochs", type=int, default=20, help="training epochs of each encoder with --workspace")
+    parser.add_argument(
+        "--stream-workspace", type=Path, default=None, help="workspace built until encoder: fast vs torch stream"
+    )
+    parser.add_argument("--stream-only", action="store_true", help="streaming figures only (no training steps)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 
     device = resolve_device("auto")
-    peak = matmul_flops_per_s(device)
-    step_s = training_step_s(args.robots, args.steps, device)
-    flops_step = 3.0 * forward_flops_per_window(EncoderConfig(), 64) * 22 * args.robots
-    achieved = flops_step / step_s
-    stream_one, stream_one_p90 = streaming_ms(1)
-    stream_many, _ = streaming_ms(args.robots)
-    restarting_one, _ = streaming_ms(1, "absolute")
-    steps_per_epoch = math.ceil(LAFAN_FRAMES // 64 / 22)
-    paper_h = PAPER_EPOCHS * steps_per_epoch * step_s / 3600
-
-    figures = {
+    figures: dict[str, object] = {
         "device": str(device),
         "torch_threads": torch.get_num_threads(),
         "robots": args.robots,
-        "train_step_s": step_s,
-        "train_windows_per_s": 22 / step_s,
-        "train_robot_windows_per_s": 22 * args.robots / step_s,
-        "model_flops_per_s": achieved,
-        "matmul_flops_per_s": peak,
-        "mfu": achieved / peak,
-        "stream_ms_per_frame_1_stream": stream_one,
-        "stream_ms_p90_1_stream": stream_one_p90,
-        f"stream_ms_per_step_{args.robots}_streams": stream_many,
-        "stream_ms_per_robot_frame": stream_many / args.robots,
-        "stream_ms_per_frame_1_stream_absolute_restarting": restarting_one,
-        "paper_budget_steps": PAPER_EPOCHS * steps_per_epoch,
-        "paper_budget_hours": paper_h,
     }
     table = Table(title=f"encoder (H=256, batch 22 windows x {args.robots} robots x 64 frames) on {device}")
     for column in ("measure", "value", "peer / target", "ratio"):
         table.add_column(column)
-    table.add_row("train windows/s", f"{22 / step_s:.1f}", f"robot-windows/s {22 * args.robots / step_s:.1f}", "")
-    table.add_row(
-        "model FLOP/s (train)", f"{achieved / 1e9:.1f} G", f"matmul {peak / 1e9:.1f} G", f"MFU {achieved / peak:.2f}"
-    )
-    table.add_row(
-        "stream CPU ms/frame, 1 core, rotary sliding",
-        f"{stream_one:.3f} (p90 {stream_one_p90:.3f})",
-        f"{STREAM_TARGET_MS} ms; absolute restarting {restarting_one:.3f}",
-        f"{stream_one / STREAM_TARGET_MS:.2f}; {stream_one / restarting_one:.2f}",
-    )
-    table.add_row(
-        f"stream ms/robot-frame, {args.robots} streams",
-        f"{stream_many / args.robots:.3f}",
-        f"{STREAM_TARGET_MS} ms",
-        f"{stream_many / args.robots / STREAM_TARGET_MS:.2f}",
-    )
-    table.add_row("paper 400 epochs LAFAN1", f"{paper_h:.1f} h", f"{PAPER_EPOCHS * steps_per_epoch} steps", "")
+    if not args.stream_only:
+        peak = matmul_flops_per_s(device)
+        step_s = training_step_s(args.robots, args.steps, device)
+        achieved = 3.0 * forward_flops_per_window(EncoderConfig(), 64) * 22 * args.robots / step_s
+        steps_per_epoch = math.ceil(LAFAN_FRAMES // 64 / 22)
+        paper_h = PAPER_EPOCHS * steps_per_epoch * step_s / 3600
+        figures |= {
+            "train_step_s": step_s,
+            "train_windows_per_s": 22 / step_s,
+            "train_robot_windows_per_s": 22 * args.robots / step_s,
+            "model_flops_per_s": achieved,
+            "matmul_flops_per_s": peak,
+            "mfu": achieved / peak,
+            "paper_budget_steps": PAPER_EPOCHS * steps_per_epoch,
+            "paper_budget_hours": paper_h,
+        }
+        table.add_row("train windows/s", f"{22 / step_s:.1f}", f"robot-windows/s {22 * args.robots / step_s:.1f}", "")
+        table.add_row(
+            "model FLOP/s (train)",
+            f"{achieved / 1e9:.1f} G",
+            f"matmul {peak / 1e9:.1f} G",
+            f"MFU {achieved / peak:.2f}",
+        )
+        table.add_row("paper 400 epochs LAFAN1", f"{paper_h:.1f} h", f"{PAPER_EPOCHS * steps_per_epoch} steps", "")
+    streams = {
+        "stream_1_stream": streaming_ms(1),
+        f"stream_{args.robots}_streams": streaming_ms(args.robots),
+        "stream_1_stream_absolute_restarting": streaming_ms(1, "absolute"),
+    }
+    figures |= streams
+    for stream, name in zip(
+        streams.values(),
+        (
+            "1 stream, rotary sliding",
+            f"{args.robots} streams (per step), rotary sliding",
+            "1 stream, absolute restarting",
+        ),
+        strict=True,
+    ):
+        torch_ms, fast_ms = stream["torch"]["ms"], stream["fast"]["ms"]
+        table.add_row(
+            f"stream CPU ms/step, 1 core, {name}: torch | fast",
+            f"{torch_ms:.3f} | {fast_ms:.3f} (p90 {stream['torch']['ms_p90']:.3f} | {stream['fast']['ms_p90']:.3f})",
+            f"{STREAM_TARGET_MS} ms = {STREAM_TARGET_RATIO:.2f} x the fp32 {ISSUE_FP32_MS} ms",
+            f"fast / torch {stream['ratio']:.2f}",
+        )
     Console().print(table)
+    if args.stream_workspace is not None:
+        figures["fast_stream_alignment"] = accuracy = fast_stream_alignment(args.stream_workspace)
+        Console().print(
+            f"fast vs torch stream, unified encoder, {accuracy['frames']} validation frames x {accuracy['robots']} robots: "
+            f"alignment {accuracy['alignment_torch']:.5f} (torch) vs {accuracy['alignment_fast']:.5f} (fast), "
+            f"difference {accuracy['alignment_fast'] - accuracy['alignment_torch']:+.2e} (target |d| <= 0.001); "
+            f"per-frame cosine fast to torch mean {accuracy['cosine_fast_torch_mean']:.7f}, "
+            f"min {accuracy['cosine_fast_torch_min']:.7f}; max |difference| {accuracy['max_abs_difference']:.2e}"
+        )
     if args.workspace is not None:
         figures["context"] = context_comparison(args.workspace, args.epochs)
         figures["context_epochs"] = args.epochs
