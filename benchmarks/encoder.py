@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -32,11 +32,13 @@ from pathlib import Path
 import numpy as np
 import torch
 from rich.console import Console
-from rich.table import Table
 
 from crossbfm.encoder import CrossEmbodimentEncoder, EncoderConfig, MultiRobotWindowDataset, StreamingEncoder
 from crossbfm.encoder.synthetic import synthetic_corpus
 from crossbfm.encoder.train import TrainConfig, resolve_device, train_epoch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import figure_table, matmul_flops_per_s, mfu_row, sync, write_figures  # noqa: E402
 
 LAFAN_FRAMES = 496_672
 PAPER_EPOCHS = 400
@@ -52,23 +54,6 @@ def forward_flops_per_window(config: EncoderConfig, frames: int) -> float:
     return 2.0 * frames * (matmul + attention)
 
 
-def matmul_flops_per_s(device: torch.device, size: int = 2048, repeats: int = 8) -> float:
-    a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
-    for _ in range(2):
-        a @ b
-    _sync(device)
-    start = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    _sync(device)
-    return repeats * 2.0 * size**3 / (time.perf_counter() - start)
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-
-
 def training_step_s(robots: int, steps: int, device: torch.device, model_config: EncoderConfig | None = None) -> float:
     """Seconds per optimisation step of 22 windows x ``robots`` robots (default model: H = 256)."""
     config = TrainConfig(device=device.type)
@@ -81,10 +66,10 @@ def training_step_s(robots: int, steps: int, device: torch.device, model_config:
     data = MultiRobotWindowDataset(corpus, corpus.robots, corpus.full_spans(), window_frames=64, seed=0)
     batches = [b for b in data.batches(0, config.batch_windows) if len(b.features) == 22 * robots][: steps + 1]
     train_epoch(model, optimizer, batches[:1], config, device)  # warm-up
-    _sync(device)
+    sync(device)
     start = time.perf_counter()
     train_epoch(model, optimizer, batches[1:], config, device)
-    _sync(device)
+    sync(device)
     return (time.perf_counter() - start) / len(batches[1:])
 
 
@@ -161,9 +146,10 @@ def context_comparison(workspace: Path, epochs: int) -> dict[str, dict]:
 
 
 def print_context(context: dict[str, dict], epochs: int) -> None:
-    table = Table(title=f"context on the embedded default (unified encoder, {epochs} epochs each, validation clips)")
-    for column in ("measure", "before: absolute, restarting", "after: rotary, sliding", "after - before"):
-        table.add_column(column)
+    table = figure_table(
+        f"context on the embedded default (unified encoder, {epochs} epochs each, validation clips)",
+        ("measure", "before: absolute, restarting", "after: rotary, sliding", "after - before"),
+    )
     before, after = context["before"], context["after"]
     rows = [
         ("validation alignment", before["alignment_mean"], after["alignment_mean"]),
@@ -225,13 +211,12 @@ def main() -> None:
         "paper_budget_steps": PAPER_EPOCHS * steps_per_epoch,
         "paper_budget_hours": paper_h,
     }
-    table = Table(title=f"encoder (H=256, batch 22 windows x {args.robots} robots x 64 frames) on {device}")
-    for column in ("measure", "value", "peer / target", "ratio"):
-        table.add_column(column)
-    table.add_row("train windows/s", f"{22 / step_s:.1f}", f"robot-windows/s {22 * args.robots / step_s:.1f}", "")
-    table.add_row(
-        "model FLOP/s (train)", f"{achieved / 1e9:.1f} G", f"matmul {peak / 1e9:.1f} G", f"MFU {achieved / peak:.2f}"
+    table = figure_table(
+        f"encoder (H=256, batch 22 windows x {args.robots} robots x 64 frames) on {device}",
+        ("measure", "value", "peer / target", "ratio"),
     )
+    table.add_row("train windows/s", f"{22 / step_s:.1f}", f"robot-windows/s {22 * args.robots / step_s:.1f}", "")
+    table.add_row(*mfu_row(achieved, peak))
     table.add_row(
         "stream CPU ms/frame, 1 core, rotary sliding",
         f"{stream_one:.3f} (p90 {stream_one_p90:.3f})",
@@ -250,8 +235,7 @@ def main() -> None:
         figures["context"] = context_comparison(args.workspace, args.epochs)
         figures["context_epochs"] = args.epochs
         print_context(figures["context"], args.epochs)
-    if args.json is not None:
-        args.json.write_text(json.dumps(figures, indent=1, sort_keys=True) + "\n")
+    write_figures(args.json, figures)
 
 
 if __name__ == "__main__":

@@ -24,7 +24,6 @@ untrained policy falls early, so tracking rollouts end sooner than a trained one
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import tempfile
@@ -32,6 +31,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import add_env_arguments, figure_table, finish  # noqa: E402
 from tracker import FB_STEPS, Stepper, configure_runtime, ppo_iterations, reference_corpora  # noqa: E402
 
 CORPUS_DURATION_S = 60.0
@@ -168,14 +168,12 @@ def rollout_timings(
 
 def _print_table(f: dict) -> None:
     from rich.console import Console
-    from rich.table import Table
 
     runtime = f["runtime"]
-    table = Table(
-        title=f"evaluate, {f['robot']} on {runtime['device_name']}, {runtime['torch_threads']} torch thread(s)"
+    table = figure_table(
+        f"evaluate, {f['robot']} on {runtime['device_name']}, {runtime['torch_threads']} torch thread(s)",
+        ("measure", "ours", "peer", "peer", "ours / peer"),
     )
-    for column in ("measure", "ours", "peer", "peer", "ours / peer"):
-        table.add_column(column)
     for mode, what in (("tracking", "tracking run (1 env per clip)"), ("prompting", "prompt hold (goal schedule)")):
         r = f["rollouts"][mode]
         table.add_row(
@@ -206,17 +204,12 @@ def _print_table(f: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--robot", default="g1")
-    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    parser.add_argument("--threads", type=int, default=1, help="torch / OpenMP threads on CPU")
-    parser.add_argument("--warp-cache", type=Path, default=None)
-    parser.add_argument("--workspace", type=Path, default=None, help="pipeline workspace to keep (default: a temp dir)")
-    parser.add_argument("--duration-s", type=float, default=CORPUS_DURATION_S, help="synthetic motion [s]")
+    add_env_arguments(parser, CORPUS_DURATION_S)
     parser.add_argument("--iterations", type=int, default=1, help="PPO iterations of the benchmark's tracker")
     parser.add_argument("--ppo-envs", type=int, default=8)
     parser.add_argument("--hold-envs", type=int, default=8)
     parser.add_argument("--hold-steps", type=int, default=100)
     parser.add_argument("--rounds", type=int, default=3, help="rounds of the prompt timing (median)")
-    parser.add_argument("--json", type=Path, default=None, help="also write every figure to this file")
     args = parser.parse_args(argv)
 
     started = time.perf_counter()
@@ -267,12 +260,8 @@ def main(argv: list[str] | None = None) -> int:
             "hold_envs": args.hold_envs,
             "hold_steps": args.hold_steps,
         },
-        wall_s=time.perf_counter() - started,
     )
-    _print_table(figures)
-    if args.json is not None:
-        args.json.write_text(json.dumps(figures, indent=1, sort_keys=True) + "\n")
-    return 0
+    return finish(figures, started, _print_table, args.json)
 
 
 if __name__ == "__main__":

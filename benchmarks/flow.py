@@ -7,7 +7,7 @@
 * MFU: the model FLOPs of those steps per second (analytic count: 2 FLOPs per multiply-add of every
   matmul, attention scores and mixing, the memory's key/value projections; backward = 2 x forward)
   against the machine's own measured fp32 matmul FLOP/s on the same device and threads (the
-  encoder benchmark's measurement);
+  encoder benchmark's measurement, :func:`_common.matmul_flops_per_s`);
 * sampling latency of one 64-frame chunk (20 Euler steps, guidance 2.5): classifier-free guidance
   as two forward passes per step against one batched pass of twice the batch, side by side.
 
@@ -22,14 +22,13 @@ in two passes (0.98x). No GPU figure: no GPU was available to this work.
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 from rich.console import Console
-from rich.table import Table
 
 from crossbfm.encoder.model import parameter_count
 from crossbfm.encoder.train import resolve_device
@@ -38,6 +37,9 @@ from crossbfm.flow.model import FlowCondition, FlowConfig, VelocityField
 from crossbfm.flow.sampling import sample_chunk
 from crossbfm.flow.train import flow_matching_loss, seeded_generator
 from crossbfm.stages.flow import PRESETS, FlowParams, flow_configs
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import figure_table, matmul_flops_per_s, mfu_row, sync, write_figures  # noqa: E402
 
 MODES = ("walk", "run", "jump", "dance")
 
@@ -50,23 +52,6 @@ def forward_flops_per_chunk(config: FlowConfig) -> float:
     per_frame += config.layers * 2 * (frames + memory) * w  # self- and cross-attention scores and mixing
     per_chunk_memory = memory * (config.latent_dim * w + config.layers * 2 * w * w)
     return 2.0 * (frames * per_frame + per_chunk_memory)
-
-
-def matmul_flops_per_s(device: torch.device, size: int = 2048, repeats: int = 8) -> float:
-    a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
-    for _ in range(2):
-        a @ b
-    _sync(device)
-    start = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    _sync(device)
-    return repeats * 2.0 * size**3 / (time.perf_counter() - start)
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
 
 
 def random_corpus(frames: int = 600, clips: int = 4) -> FlowCorpus:
@@ -91,13 +76,13 @@ def training_step_s(config: FlowConfig, batch: int, steps: int, device: torch.de
     batches = [sampler.batch(sampler.draw(np.random.default_rng([0, s]), batch)).to(device) for s in range(steps + 1)]
     times = []
     for s, chunk_batch in enumerate(batches):
-        _sync(device)
+        sync(device)
         start = time.perf_counter()
         loss = flow_matching_loss(model, chunk_batch, seeded_generator(0, s), 0.1)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        _sync(device)
+        sync(device)
         times.append(time.perf_counter() - start)
     return float(np.median(times[1:]))  # the first step warms up
 
@@ -114,10 +99,10 @@ def sampling_ms(config: FlowConfig, device: torch.device, batched: bool, repeats
     noise = torch.randn(1, config.chunk_frames, 256, device=device)
     times = []
     for _ in range(repeats + 1):
-        _sync(device)
+        sync(device)
         start = time.perf_counter()
         sample_chunk(model, noise, condition, steps=20, guidance=2.5, batched=batched)
-        _sync(device)
+        sync(device)
         times.append(time.perf_counter() - start)
     return 1e3 * float(np.median(times[1:]))
 
@@ -160,13 +145,9 @@ def main() -> None:
         f"flow {args.preset} (W={config.width}, {config.layers} layers, {parameters / 1e6:.2f} M parameters; "
         f"batch {batch} x {config.chunk_frames} frames) on {device}, {torch.get_num_threads()} threads"
     )
-    table = Table(title=title)
-    for column in ("measure", "value", "peer", "ratio"):
-        table.add_column(column)
+    table = figure_table(title, ("measure", "value", "peer", "ratio"))
     table.add_row("train tokens/s", f"{tokens_per_s:,.0f}", f"chunks/s {batch / step_s:.2f}", "")
-    table.add_row(
-        "model FLOP/s (train)", f"{achieved / 1e9:.1f} G", f"matmul {peak / 1e9:.1f} G", f"MFU {achieved / peak:.2f}"
-    )
+    table.add_row(*mfu_row(achieved, peak))
     table.add_row(
         "sample 1 chunk, 20 steps, CFG 2.5",
         f"batched {batched_ms:.1f} ms",
@@ -174,8 +155,7 @@ def main() -> None:
         f"{two_pass_ms / batched_ms:.2f}x",
     )
     Console().print(table)
-    if args.json is not None:
-        args.json.write_text(json.dumps(figures, indent=1, sort_keys=True) + "\n")
+    write_figures(args.json, figures)
 
 
 if __name__ == "__main__":

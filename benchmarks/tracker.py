@@ -32,13 +32,16 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import json
 import os
 import statistics
+import sys
 import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import add_env_arguments, figure_table, finish  # noqa: E402
 
 DEFAULT_WARP_CACHE = Path.home() / ".cache" / "crossbfm" / "warp"
 TARGET_RATIO = 0.9
@@ -219,15 +222,12 @@ def ppo_iterations(robot, corpus_file: Path, *, num_envs: int, iterations: int, 
 
 def _print_table(f: dict) -> None:
     from rich.console import Console
-    from rich.table import Table
 
     title = (
         f"tracker env, G1, {f['num_envs']} envs on {f['runtime']['device_name']}, "
         f"{f['runtime']['torch_threads']} torch thread(s), OMP_NUM_THREADS={f['runtime']['omp_num_threads']}"
     )
-    table = Table(title=title)
-    for column in ("measure", "ours (latent, crossbfm G1)", "mjlab stock G1 tracking", "ratio"):
-        table.add_column(column)
+    table = figure_table(title, ("measure", "ours (latent, crossbfm G1)", "mjlab stock G1 tracking", "ratio"))
     ours, stock = f["ours"], f["stock"]
     table.add_row(
         "env-steps/s (median round)",
@@ -281,17 +281,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=int, default=10, help="untimed steps per env first")
     parser.add_argument("--actions", choices=("zero", "random"), default="zero")
     parser.add_argument("--iterations", type=int, default=3, help="PPO iterations for the update share")
-    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    parser.add_argument("--threads", type=int, default=1, help="torch / OpenMP threads on CPU")
-    parser.add_argument("--warp-cache", type=Path, default=None)
-    parser.add_argument("--workspace", type=Path, default=None, help="pipeline workspace to keep (default: a temp dir)")
-    parser.add_argument(
-        "--duration-s", type=float, default=CORPUS_DURATION_S, help="synthetic motion for the corpus [s]"
-    )
+    add_env_arguments(parser, CORPUS_DURATION_S)
     parser.add_argument("--fb-steps", type=int, default=FB_STEPS, help="fb-offline steps of the label stage")
     parser.add_argument("--jobs", type=int, default=1, help="pipeline worker processes")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--json", type=Path, default=None, help="also write every figure to this file")
     args = parser.parse_args(argv)
 
     started = time.perf_counter()
@@ -373,12 +366,8 @@ def main(argv: list[str] | None = None) -> int:
             "duration_s": args.duration_s,
             "fb_steps": args.fb_steps,
         },
-        wall_s=time.perf_counter() - started,
     )
-    _print_table(figures)
-    if args.json is not None:
-        args.json.write_text(json.dumps(figures, indent=1, sort_keys=True) + "\n")
-    return 0
+    return finish(figures, started, _print_table, args.json)
 
 
 if __name__ == "__main__":

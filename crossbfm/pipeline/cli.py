@@ -79,10 +79,12 @@ def run(
         executor=executor,
         ray_address=ray_address,
     )
-    console = _console(quiet)
-    for name, info in report.stages.items():
-        if info.get("metrics") and info["status"] == "built":
-            console.print(f"{name}: {summarize_metrics(info['metrics'], limit=None)}")
+    built = [(name, info["metrics"]) for name, info in report.stages.items() if info["status"] == "built"]
+    if built and not quiet:  # a run with every stage cached does not import rich
+        console = _console()
+        for name, metrics in built:
+            if metrics:
+                console.print(f"{name}: {summarize_metrics(metrics, limit=None)}")
 
 
 @app.command()

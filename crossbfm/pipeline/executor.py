@@ -17,17 +17,18 @@ import signal
 import time
 import traceback
 from collections.abc import Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass
-from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from crossbfm.errors import CrossBFMError
 from crossbfm.pipeline.config import RunSettings
 from crossbfm.pipeline.stage import Stage, StageContext, UnitSpec, canonical_json
 from crossbfm.pipeline.store import UNIT_RECORD_NAME, Store, hash_outputs, host_info, utc_now
+
+if TYPE_CHECKING:
+    from concurrent.futures import ProcessPoolExecutor
 
 
 @dataclass(frozen=True)
@@ -152,6 +153,10 @@ class LocalProcessExecutor:
             # A single unit (a training run) gets this process and all its threads.
             yield from InlineExecutor().run(tasks)
             return
+        # imported here: a run with every stage cached starts no pool and skips importing multiprocessing
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+        from multiprocessing import get_context
+
         context = get_context("spawn")
         pool = ProcessPoolExecutor(self.jobs, mp_context=context, initializer=_init_worker)
         try:
