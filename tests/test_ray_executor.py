@@ -99,6 +99,13 @@ def _run(env, workspace, *args, graph=GRAPH, timeout=300) -> subprocess.Complete
     )
 
 
+def _start_run(env, workspace: Path, *args: str, stdout=subprocess.PIPE) -> subprocess.Popen:
+    """A ``pipeline run`` driver on the cluster, running in the background; stderr (text) piped."""
+    return subprocess.Popen(
+        _ray_cmd(env, workspace, "run", *args), env=env, stdout=stdout, stderr=subprocess.PIPE, text=True
+    )
+
+
 def _verify(env, workspace, graph=GRAPH) -> None:
     cmd = [sys.executable, "-m", "crossbfm.pipeline.cli", "verify", "-w", str(workspace)] + (
         ["--graph", graph] if graph else []
@@ -109,13 +116,7 @@ def _verify(env, workspace, graph=GRAPH) -> None:
 
 @pytest.mark.slow  # the cluster's start-up and a driver's workers: about a minute on 2 loaded cores
 def test_worker_killed_mid_unit_is_retried_and_the_run_completes(cluster_env, tmp_path):
-    proc = subprocess.Popen(
-        _ray_cmd(cluster_env, tmp_path, "run", *SLOW),
-        env=cluster_env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = _start_run(cluster_env, tmp_path, *SLOW)
     # a running unit's temp folder is store/tmp/unit-<key>-<worker pid>-<uuid>
     found: list[tuple[str, int]] = []
 
@@ -144,13 +145,7 @@ def test_worker_killed_mid_unit_is_retried_and_the_run_completes(cluster_env, tm
 def test_two_drivers_racing_on_one_store_get_the_lock_message_and_nothing_corrupt(cluster_env, tmp_path):
     # units long enough that the first driver still holds the lock when the second has imported
     long_units = ["--set", "source.n_items=4", "--set", "source.sleep_s=10"]
-    first = subprocess.Popen(
-        _ray_cmd(cluster_env, tmp_path, "run", *long_units),
-        env=cluster_env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    first = _start_run(cluster_env, tmp_path, *long_units, stdout=subprocess.DEVNULL)
     try:
         _wait_for(lambda: f'"pid": {first.pid}' in _read(tmp_path / "lock"), timeout_s=120)  # holds the lock
         second = _run(cluster_env, tmp_path, "run", *long_units)
@@ -176,13 +171,7 @@ cancelled (a C++ check, "Tried to complete task that was not pending"): not the 
 
 
 def _interrupt_a_run(cluster_env, workspace: Path) -> tuple[subprocess.Popen, str]:
-    proc = subprocess.Popen(
-        _ray_cmd(cluster_env, workspace, "run", *SLOW),
-        env=cluster_env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = _start_run(cluster_env, workspace, *SLOW)
     _wait_for(lambda: len(_published_units(workspace, "source")) >= 1, timeout_s=120)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
