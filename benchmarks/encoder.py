@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from rich.console import Console
 
+from crossbfm.distributed import DataParallel
 from crossbfm.encoder import CrossEmbodimentEncoder, EncoderConfig, MultiRobotWindowDataset, StreamingEncoder
 from crossbfm.encoder.synthetic import synthetic_corpus
 from crossbfm.encoder.train import TrainConfig, resolve_device, train_epoch
@@ -65,10 +66,11 @@ def training_step_s(robots: int, steps: int, device: torch.device, model_config:
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     data = MultiRobotWindowDataset(corpus, corpus.robots, corpus.full_spans(), window_frames=64, seed=0)
     batches = [b for b in data.batches(0, config.batch_windows) if len(b.features) == 22 * robots][: steps + 1]
-    train_epoch(model, optimizer, batches[:1], config, device)  # warm-up
+    alone = DataParallel(device=device)  # one process, no process group
+    train_epoch(model, optimizer, batches[:1], config, alone, robots)  # warm-up
     sync(device)
     start = time.perf_counter()
-    train_epoch(model, optimizer, batches[1:], config, device)
+    train_epoch(model, optimizer, batches[1:], config, alone, robots)
     sync(device)
     return (time.perf_counter() - start) / len(batches[1:])
 

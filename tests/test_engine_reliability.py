@@ -110,6 +110,8 @@ def _garbage(path):
 @pytest.mark.parametrize("record", ["manifest.json", "unit.json", "latest.json", "unit.json valid JSON, wrong shape"])
 def test_garbage_in_a_store_record_is_reported_then_rebuilt(server, tmp_path, record):
     assert cli(server, tmp_path, "run", "-j", "1").returncode == 0
+    # a no-op run: each unit checked out, so the next checks go by stat signatures alone
+    assert set(built_and_cached(cli(server, tmp_path, "run")).values()) == {"cached"}
     before = manifests(tmp_path)
     double = tmp_path / "store" / "double"
     if record == "manifest.json":
@@ -147,6 +149,7 @@ def test_garbage_in_a_store_record_is_reported_then_rebuilt(server, tmp_path, re
 
 def test_an_edit_that_keeps_size_and_mtime_is_still_rebuilt(server, tmp_path):
     assert cli(server, tmp_path, "run", "-j", "1").returncode == 0
+    assert set(built_and_cached(cli(server, tmp_path, "run")).values()) == {"cached"}
     target = next((tmp_path / "store" / "double" / "units").glob("*/values.npy"))
     st = target.stat()
     data = bytearray(target.read_bytes())
@@ -158,6 +161,29 @@ def test_an_edit_that_keeps_size_and_mtime_is_still_rebuilt(server, tmp_path):
     rebuilt = cli(server, tmp_path, "run", "-j", "1")
     assert "units 1 built / 3 reused" in rebuilt.stderr, rebuilt
     _verify_clean(server, tmp_path)
+
+
+def test_a_cached_check_reads_no_unit_record_until_a_file_changes(tmp_path, monkeypatch):
+    """Once a unit has checked out, later checks stat its ``unit.json`` and outputs instead of
+    reading its records; a changed file sends it through the full check again."""
+    from crossbfm.pipeline import open_pipeline
+    from crossbfm.pipeline.store import Store
+
+    open_pipeline(tmp_path, graph=GRAPH).run(jobs=1)
+    assert {s.status for s in open_pipeline(tmp_path, graph=GRAPH).status()} == {"fresh"}  # checks out
+    reads = []
+    read_unit = Store.read_unit
+    monkeypatch.setattr(Store, "read_unit", lambda self, *args: reads.append(args) or read_unit(self, *args))
+    assert {s.status for s in open_pipeline(tmp_path, graph=GRAPH).status()} == {"fresh"}
+    assert reads == []
+
+    target = next((tmp_path / "store" / "double" / "units").glob("*/values.npy"))
+    target.write_bytes(target.read_bytes())  # same bytes, a new ctime
+    assert {s.status for s in open_pipeline(tmp_path, graph=GRAPH).status()} == {"fresh"}
+    assert len(reads) == 1  # that unit's record, then re-hashed: intact
+    (target.parent / "unit.json").write_text("{}")
+    states = {s.stage: s for s in open_pipeline(tmp_path, graph=GRAPH).status()}
+    assert states["double"].status == "corrupt" and "unit.json (damaged" in states["double"].reasons[0]
 
 
 def test_a_stage_that_is_not_implemented_is_refused_before_any_work(server, tmp_path):
@@ -192,6 +218,7 @@ def test_code_keys_are_the_same_through_the_ast_cache_even_a_damaged_one(tmp_pat
 
     modules = [stage.__module__ for stage in DEFAULT_STAGES[:3]]  # ingest, retarget, align
     fingerprint._CLOSURES.clear()
+    fingerprint.use_file_digests(fingerprint.FileDigestCache())  # each closure computed, not reused
     plain = [fingerprint.code_fingerprint(m) for m in modules]
     cache_file = tmp_path / "code_cache.json"
 
@@ -208,6 +235,7 @@ def test_code_keys_are_the_same_through_the_ast_cache_even_a_damaged_one(tmp_pat
     for case, damage_it in damage.items():
         damage_it()
         fingerprint._CLOSURES.clear()
+        fingerprint.use_file_digests(fingerprint.FileDigestCache())
         cache = fingerprint.AstCache(cache_file)
         assert [fingerprint.code_fingerprint(m, cache) for m in modules] == plain, case
         cache.save()

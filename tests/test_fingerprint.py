@@ -93,8 +93,96 @@ def test_planning_a_run_imports_no_numerical_library(tmp_path):
     assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
 
 
+LINES_GRAPH = """
+from crossbfm.pipeline.stage import Stage, UnitSpec
+
+
+class LinesStage(Stage):
+    name = "lines"
+    libraries = ()
+    description = "one text file per unit"
+
+    def units(self, ctx):
+        return [UnitSpec(f"part{i}") for i in range(3)]
+
+    def run_unit(self, ctx, unit, out_dir):
+        (out_dir / "text.txt").write_text(unit.name)
+        return {}
+
+
+STAGES = (LinesStage,)
+"""
+NOT_FOR_A_NO_OP_RUN = (*HEAVY_MODULES, "rich", "multiprocessing", "concurrent.futures")
+"""What a run with every stage cached must not import (pydantic it does: typer 0.29 converts
+every non-flag option's value through a pydantic TypeAdapter)."""
+
+
+def test_a_no_op_run_imports_no_numerical_library_nor_rich_nor_multiprocessing(tmp_path):
+    """`pipeline run` with everything cached plans, checks every output and prints plain lines."""
+    (tmp_path / "lines_graph.py").write_text(LINES_GRAPH)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    args = ["run", "--graph", "lines_graph:STAGES", "--workspace", str(tmp_path / "ws"), "-j", "2"]
+    build = subprocess.run(
+        [sys.executable, "-m", "crossbfm.pipeline.cli", *args], env=env, capture_output=True, text=True
+    )
+    assert build.returncode == 0 and "lines     built" in build.stderr, build.stderr
+    script = (
+        "import sys\n"
+        "from crossbfm.pipeline import cli\n"
+        "try:\n"
+        f"    cli.main({args!r})\n"
+        "except SystemExit as exc:\n"
+        "    assert not exc.code, exc.code\n"
+        f"print(sorted(m for m in {NOT_FOR_A_NO_OP_RUN!r} if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
+    assert "lines     cached" in out.stderr, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_a_code_fingerprint_is_reused_while_its_sources_and_their_folders_are_unchanged(tmp_path, monkeypatch):
+    package = tmp_path / "extension_stages"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "stage.py").write_text("from extension_stages import helpers\n\nSCALE = helpers.SCALE\n")
+    helpers = package / "helpers.py"
+    helpers.write_text("SCALE = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "extension_stages", raising=False)
+    cache_file = tmp_path / "file_cache.json"
+    closures = []
+    module_closure = fingerprint._module_closure
+    monkeypatch.setattr(fingerprint, "_module_closure", lambda *args: closures.append(args) or module_closure(*args))
+
+    def code_key() -> str:  # as a fresh process of the workspace computes it
+        fingerprint._CLOSURES.clear()
+        fingerprint._module_path.cache_clear()
+        fingerprint._module_source.cache_clear()
+        cache = fingerprint.FileDigestCache(cache_file)
+        fingerprint.use_file_digests(cache)
+        try:
+            return fingerprint.code_fingerprint("extension_stages.stage")
+        finally:
+            cache.save()
+            fingerprint.use_file_digests(fingerprint.FileDigestCache())
+
+    first = code_key()
+    assert code_key() == first and len(closures) == 1  # from the cache: no source read
+
+    stat = helpers.stat()  # an imported module edited, size and mtime put back: the ctime tells
+    helpers.write_text("SCALE = 2\n")
+    os.utime(helpers, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    edited = code_key()
+    assert edited != first and len(closures) == 2
+
+    (package / "unused.py").write_text("X = 1\n")  # a module added to the folder: recomputed, same code
+    assert code_key() == edited and len(closures) == 3
+    assert code_key() == edited and len(closures) == 3
+
+
 @pytest.mark.parametrize(
-    "package", ["crossbfm.bfm", "crossbfm.encoder", "crossbfm.flow", "crossbfm.release", "crossbfm.retarget", "crossbfm.robots"]
+    "package",
+    ["crossbfm.bfm", "crossbfm.encoder", "crossbfm.flow", "crossbfm.release", "crossbfm.retarget", "crossbfm.robots"],
 )
 def test_lazy_package_namespaces_export_what_they_list(package):
     module = __import__(package, fromlist=["__all__"])

@@ -41,6 +41,7 @@ from crossbfm.pipeline.store import (
     DEFAULT_WORKSPACE,
     FILE_CACHE_NAME,
     MANIFEST_NAME,
+    UNIT_RECORD_NAME,
     Store,
     check_outputs,
     hash_outputs,
@@ -102,6 +103,7 @@ class Pipeline:
         """Everything the stage key is made of (memoised per pipeline object)."""
         if name not in self._components:
             stage_cls = self.graph[name]
+            use_file_digests(self._file_cache)
             base = {
                 "stage": name,
                 "code": code_fingerprint(stage_cls.__module__, self._ast_cache),
@@ -109,7 +111,6 @@ class Pipeline:
                 "libraries": library_versions(stage_cls.libraries),
             }
             base["inputs"] = {dep: self.key(dep) for dep in self.graph[name].inputs}
-            use_file_digests(self._file_cache)
             base["fingerprint"] = dict(self.graph[name]().fingerprint(self.params[name]))
             self._components[name] = base
             self._ast_cache.save()
@@ -179,10 +180,28 @@ class Pipeline:
         if bad:
             damaged[f"{entry.stage}/{entry.key[:12]}"] = bad
         for unit in entry.manifest["units"]:
-            bad = self.unit_problems(entry.stage, unit["key"], rehash)
+            if rehash:
+                bad = self.unit_problems(entry.stage, unit["key"], rehash=True)
+            else:
+                bad = self._listed_unit_problems(entry, unit)
             if bad:
                 damaged[f"{entry.stage}/units/{unit['name']}"] = bad
+        self._file_cache.save()
         return damaged
+
+    def _listed_unit_problems(self, entry: StageEntry, unit: Mapping[str, Any]) -> list[str]:
+        """:meth:`unit_problems` of a unit ``entry`` lists, without reading the unit's records
+        while its ``unit.json`` and every output the manifest lists for it have the stat
+        signatures they had when they last checked out (the workspace's file-digest cache)."""
+        folder = self.store.unit_dir(entry.stage, unit["key"])
+        files = [folder / UNIT_RECORD_NAME, *(folder / out["path"] for out in unit["outputs"])]
+        cache_key = f"intact unit {folder}"
+        if self._file_cache.unchanged(cache_key, files) == unit["key"]:
+            return []
+        problems = self.unit_problems(entry.stage, unit["key"], folder=folder)
+        if not problems:
+            self._file_cache.remember(cache_key, unit["key"], files)
+        return problems
 
     def state(self, name: str) -> StageState:
         stage_cls = self.graph[name]
