@@ -218,7 +218,6 @@ def test_code_keys_are_the_same_through_the_ast_cache_even_a_damaged_one(tmp_pat
 
     modules = [stage.__module__ for stage in DEFAULT_STAGES[:3]]  # ingest, retarget, align
     fingerprint._CLOSURES.clear()
-    fingerprint.use_file_digests(fingerprint.FileDigestCache())  # each closure computed, not reused
     plain = [fingerprint.code_fingerprint(m) for m in modules]
     cache_file = tmp_path / "code_cache.json"
 
@@ -235,7 +234,6 @@ def test_code_keys_are_the_same_through_the_ast_cache_even_a_damaged_one(tmp_pat
     for case, damage_it in damage.items():
         damage_it()
         fingerprint._CLOSURES.clear()
-        fingerprint.use_file_digests(fingerprint.FileDigestCache())
         cache = fingerprint.AstCache(cache_file)
         assert [fingerprint.code_fingerprint(m, cache) for m in modules] == plain, case
         cache.save()

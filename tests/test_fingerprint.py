@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from crossbfm.pipeline import fingerprint
+from crossbfm.pipeline import fingerprint, reuse
 from crossbfm.pipeline.registry import DEFAULT_STAGES
 from crossbfm.robots import resolve
 
@@ -149,35 +149,31 @@ def test_a_code_fingerprint_is_reused_while_its_sources_and_their_folders_are_un
     helpers.write_text("SCALE = 1\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.delitem(sys.modules, "extension_stages", raising=False)
-    cache_file = tmp_path / "file_cache.json"
-    closures = []
-    module_closure = fingerprint._module_closure
-    monkeypatch.setattr(fingerprint, "_module_closure", lambda *args: closures.append(args) or module_closure(*args))
+    computed = []
+    code_fingerprint = fingerprint.code_fingerprint
+    monkeypatch.setattr(fingerprint, "code_fingerprint", lambda *args: computed.append(args) or code_fingerprint(*args))
 
     def code_key() -> str:  # as a fresh process of the workspace computes it
         fingerprint._CLOSURES.clear()
-        fingerprint._module_path.cache_clear()
         fingerprint._module_source.cache_clear()
-        cache = fingerprint.FileDigestCache(cache_file)
-        fingerprint.use_file_digests(cache)
+        cache = reuse.ReuseCache(tmp_path / "file_cache.json")
         try:
-            return fingerprint.code_fingerprint("extension_stages.stage")
+            return reuse.code_fingerprint("extension_stages.stage", fingerprint.AstCache(), cache)
         finally:
             cache.save()
-            fingerprint.use_file_digests(fingerprint.FileDigestCache())
 
     first = code_key()
-    assert code_key() == first and len(closures) == 1  # from the cache: no source read
+    assert code_key() == first and len(computed) == 1  # from the cache: no source read
 
     stat = helpers.stat()  # an imported module edited, size and mtime put back: the ctime tells
     helpers.write_text("SCALE = 2\n")
     os.utime(helpers, ns=(stat.st_atime_ns, stat.st_mtime_ns))
     edited = code_key()
-    assert edited != first and len(closures) == 2
+    assert edited != first and len(computed) == 2
 
     (package / "unused.py").write_text("X = 1\n")  # a module added to the folder: recomputed, same code
-    assert code_key() == edited and len(closures) == 3
-    assert code_key() == edited and len(closures) == 3
+    assert code_key() == edited and len(computed) == 3
+    assert code_key() == edited and len(computed) == 3
 
 
 @pytest.mark.parametrize(

@@ -14,6 +14,7 @@ Every operation here is also a CLI command (:mod:`crossbfm.pipeline.cli`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -23,18 +24,11 @@ from typing import Any
 from crossbfm.errors import ConfigError, StageFailedError, StageNotImplementedError
 from crossbfm.pipeline.config import CONFIG_FILE_NAME, resolve_params, run_settings
 from crossbfm.pipeline.executor import UnitTask, open_executor, stage_path
-from crossbfm.pipeline.fingerprint import (
-    AstCache,
-    FileDigestCache,
-    code_fingerprint,
-    code_modules,
-    content_key,
-    library_versions,
-    use_file_digests,
-)
+from crossbfm.pipeline.fingerprint import AstCache, code_modules, content_key, library_versions, use_file_digests
 from crossbfm.pipeline.records import DamagedRecordError
 from crossbfm.pipeline.registry import StageGraph, default_graph
 from crossbfm.pipeline.reporting import Reporter, SilentReporter
+from crossbfm.pipeline.reuse import ReuseCache, checked_out, code_fingerprint
 from crossbfm.pipeline.stage import Params, StageContext, StageEntry, UnitRecord, UnitSpec
 from crossbfm.pipeline.store import (
     CODE_CACHE_NAME,
@@ -95,7 +89,7 @@ class Pipeline:
         self.params: dict[str, Params] = resolve_params(self.graph, self.config_file, overrides)
         self._components: dict[str, dict[str, Any]] = {}
         self._ast_cache = AstCache(self.workspace / CODE_CACHE_NAME)
-        self._file_cache = FileDigestCache(self.workspace / FILE_CACHE_NAME)
+        self._file_cache = ReuseCache(self.workspace / FILE_CACHE_NAME)
         self._unit_base_keys: dict[str, str] = {}
 
     # ---------------------------------------------------------------- keys
@@ -106,7 +100,7 @@ class Pipeline:
             use_file_digests(self._file_cache)
             base = {
                 "stage": name,
-                "code": code_fingerprint(stage_cls.__module__, self._ast_cache),
+                "code": code_fingerprint(stage_cls.__module__, self._ast_cache, self._file_cache),
                 "params": self.params[name].to_json(),
                 "libraries": library_versions(stage_cls.libraries),
             }
@@ -191,17 +185,12 @@ class Pipeline:
 
     def _listed_unit_problems(self, entry: StageEntry, unit: Mapping[str, Any]) -> list[str]:
         """:meth:`unit_problems` of a unit ``entry`` lists, without reading the unit's records
-        while its ``unit.json`` and every output the manifest lists for it have the stat
-        signatures they had when they last checked out (the workspace's file-digest cache)."""
+        while its ``unit.json`` and the outputs the manifest lists for it are unchanged since
+        they last checked out (:func:`crossbfm.pipeline.reuse.checked_out`)."""
         folder = self.store.unit_dir(entry.stage, unit["key"])
         files = [folder / UNIT_RECORD_NAME, *(folder / out["path"] for out in unit["outputs"])]
-        cache_key = f"intact unit {folder}"
-        if self._file_cache.unchanged(cache_key, files) == unit["key"]:
-            return []
-        problems = self.unit_problems(entry.stage, unit["key"], folder=folder)
-        if not problems:
-            self._file_cache.remember(cache_key, unit["key"], files)
-        return problems
+        check = functools.partial(self.unit_problems, entry.stage, unit["key"], folder=folder)
+        return checked_out(self._file_cache, f"intact unit {folder}", files, check)
 
     def state(self, name: str) -> StageState:
         stage_cls = self.graph[name]

@@ -101,8 +101,8 @@ _PACKAGE_DIR = Path(__file__).resolve().parents[1]
 
 
 @cache
-def _module_path(module: str) -> Path | None:
-    """Source file of a module, located without importing it.
+def _module_source(module: str) -> tuple[Path, str] | None:
+    """Source of a module, located without importing it.
 
     crossbfm modules are looked up on disk (no parent package runs); modules of an extension
     package go through ``importlib.util.find_spec``.
@@ -118,14 +118,10 @@ def _module_path(module: str) -> Path | None:
         except (ImportError, ValueError):
             return None
         candidates = [Path(spec.origin)] if spec is not None and spec.origin else []
-    return next((path for path in candidates if path.suffix == ".py" and path.is_file()), None)
-
-
-@cache
-def _module_source(module: str) -> tuple[Path, str] | None:
-    """``(path, source)`` of a module (:func:`_module_path`), ``None`` when it has no source file."""
-    path = _module_path(module)
-    return None if path is None else (path, path.read_text(encoding="utf-8"))
+    for path in candidates:
+        if path.suffix == ".py" and path.is_file():
+            return path, path.read_text(encoding="utf-8")
+    return None
 
 
 class _JsonCache:
@@ -195,29 +191,15 @@ class FileDigestCache(_JsonCache):
     unchanged, so a cached run does not re-read megabytes of meshes."""
 
     def digest(self, key: str, compute: Callable[[], tuple[str, Iterable[Path]]]) -> str:
-        cached = self.unchanged(key)
-        if cached is not None:
-            return cached
-        digest, files = compute()
-        self.remember(key, digest, files)
-        return digest
-
-    def unchanged(self, key: str, files: Iterable[Path] | None = None) -> str | None:
-        """The digest remembered under ``key`` while every file it was computed from is unchanged
-        (and, given ``files``, those are exactly the files it covers), else ``None``."""
         entry = self._get(key)
-        if not _valid_digest_entry(entry):
-            return None
-        if files is not None and set(entry[1]) != {str(f) for f in files}:
-            return None
-        return entry[0] if _signatures_match(entry[1]) else None
-
-    def remember(self, key: str, digest: str, files: Iterable[Path]) -> None:
-        """Keep ``digest`` under ``key`` with the stat signatures ``files`` have now."""
+        if _valid_digest_entry(entry) and _signatures_match(entry[1]):
+            return entry[0]
+        digest, files = compute()
         try:
             self._put(key, [digest, {str(f): stat_signature(os.stat(f)) for f in files}])
-        except OSError:  # a file vanished meanwhile: do not cache
+        except OSError:  # a file vanished while hashing: do not cache
             pass
+        return digest
 
 
 def _valid_digest_entry(entry: object) -> bool:
@@ -334,20 +316,8 @@ def _module_closure(module: str, ast_cache: AstCache = _NO_CACHE) -> dict[str, s
 
 
 def code_fingerprint(module: str, ast_cache: AstCache = _NO_CACHE) -> str:
-    """sha256 over the ASTs of ``module`` and every crossbfm module it imports, transitively.
-
-    Reused from the file-digest cache (:func:`file_digests`) while every source file of the
-    closure and every folder holding one is unchanged (size, mtime, ctime, inode): a folder
-    changes when a module is added to or removed from it, which can change what an import names.
-    """
-
-    def compute() -> tuple[str, list[Path]]:
-        closure = _module_closure(module, ast_cache)
-        files = [path for name in closure if (path := _module_path(name)) is not None]
-        return content_key(closure), sorted({*files, *(f.parent for f in files)})
-
-    # the key names where the module and crossbfm are: another checkout is other code
-    return file_digests().digest(f"code {module} at {_module_path(module)} with {_PACKAGE_DIR}", compute)
+    """sha256 over the ASTs of ``module`` and every crossbfm module it imports, transitively."""
+    return content_key(_module_closure(module, ast_cache))
 
 
 def code_modules(module: str) -> list[str]:

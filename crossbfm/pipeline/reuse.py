@@ -1,0 +1,70 @@
+"""What a cached run reuses from the last one without re-reading: code fingerprints and intact units.
+
+Both are kept in the workspace's file-digest cache (``file_cache.json``, a
+:class:`~crossbfm.pipeline.fingerprint.FileDigestCache`) under the stat signatures (size, mtime,
+ctime, inode) of the files they were computed from, and recomputed as soon as one differs:
+
+* a stage's code fingerprint, over the source of every module of its closure and every folder
+  holding one (a folder changes when a module is added or removed, which can change what an
+  import names);
+* a published unit that checked out (its ``unit.json`` valid, every output matching its sha256),
+  over its ``unit.json`` and the outputs its stage's manifest lists for it.
+
+Planning imports this module, stages do not: it is outside every stage's code fingerprint.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+from crossbfm.pipeline import fingerprint
+from crossbfm.pipeline.fingerprint import AstCache, FileDigestCache
+
+_PACKAGE_DIR = Path(__file__).resolve().parents[1]
+_INTACT = "checked out"
+
+
+class ReuseCache(FileDigestCache):
+    """A workspace's file-digest cache that also remembers results only once they are known good."""
+
+    def unchanged(self, key: str, files: Iterable[Path]) -> str | None:
+        """The value remembered under ``key`` while it covers exactly ``files`` and each is unchanged."""
+        entry = self._get(key)
+        if not fingerprint._valid_digest_entry(entry) or set(entry[1]) != {str(f) for f in files}:
+            return None
+        return entry[0] if fingerprint._signatures_match(entry[1]) else None
+
+    def remember(self, key: str, value: str, files: Iterable[Path]) -> None:
+        """Keep ``value`` under ``key`` with the stat signatures ``files`` have now."""
+        try:
+            self._put(key, [value, {str(f): fingerprint.stat_signature(os.stat(f)) for f in files}])
+        except OSError:  # a file vanished meanwhile: do not keep it
+            pass
+
+
+def code_fingerprint(module: str, ast_cache: AstCache, cache: FileDigestCache) -> str:
+    """:func:`crossbfm.pipeline.fingerprint.code_fingerprint` of ``module``, reused from ``cache``
+    while the sources of its closure and their folders are unchanged."""
+
+    def compute() -> tuple[str, list[Path]]:
+        digest = fingerprint.code_fingerprint(module, ast_cache)
+        files = [found[0] for name in fingerprint.code_modules(module) if (found := fingerprint._module_source(name))]
+        return digest, sorted({*files, *(f.parent for f in files)})
+
+    # the key names where the module and crossbfm are: another checkout is other code
+    where = getattr(sys.modules.get(module), "__file__", None)
+    return cache.digest(f"code {module} at {where} with {_PACKAGE_DIR}", compute)
+
+
+def checked_out(cache: ReuseCache, key: str, files: list[Path], check: Callable[[], list[str]]) -> list[str]:
+    """``check()``'s problems, ``[]`` without calling it while ``files`` are as they were when it
+    last found none (then remembered under ``key``)."""
+    if cache.unchanged(key, files) == _INTACT:
+        return []
+    problems = check()
+    if not problems:
+        cache.remember(key, _INTACT, files)
+    return problems
