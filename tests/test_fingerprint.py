@@ -121,10 +121,11 @@ def test_a_no_op_run_imports_no_numerical_library_nor_rich_nor_multiprocessing(t
     """`pipeline run` with everything cached plans, checks every output and prints plain lines."""
     (tmp_path / "lines_graph.py").write_text(LINES_GRAPH)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
-    args = ["run", "--graph", "lines_graph:STAGES", "--workspace", str(tmp_path / "ws"), "-j", "2"]
+    args = ["run", "--graph", "lines_graph:STAGES", "--workspace", str(tmp_path / "ws")]
     build = subprocess.run(
-        [sys.executable, "-m", "crossbfm.pipeline.cli", *args], env=env, capture_output=True, text=True
+        [sys.executable, "-m", "crossbfm.pipeline.cli", *args, "-j", "1"], env=env, capture_output=True, text=True
     )
+    args += ["-j", "2"]  # a pool's worth of jobs: still no pool, nor multiprocessing, for a no-op
     assert build.returncode == 0 and "lines     built" in build.stderr, build.stderr
     script = (
         "import sys\n"
