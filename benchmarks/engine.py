@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -42,14 +43,49 @@ sys.path.insert(0, str(ROOT))
 
 from crossbfm.pipeline.fingerprint import sha256_file  # noqa: E402
 
+TOY = ["--graph", "toy_stages:STAGES", "--set", "source.length=100"]
 
-def _timed(cmd: list[str], env: dict[str, str], repeats: int) -> float:
-    samples = []
+
+def _env(code: Path, pycache: Path | None, extra_path: Path | None = None) -> dict[str, str]:
+    """The environment of a timed process running the toolkit of checkout ``code``: with Python's
+    bytecode cache in ``pycache`` (as an installed package has it), or none (``None``: every
+    module compiled at each start, as under ``PYTHONDONTWRITEBYTECODE`` without ``__pycache__``)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONDONTWRITEBYTECODE", "PYTHONPYCACHEPREFIX")}
+    env["PYTHONPATH"] = os.pathsep.join(str(p) for p in (code, extra_path) if p is not None)
+    if pycache is None:
+        env["PYTHONDONTWRITEBYTECODE"] = "1"
+    else:
+        env["PYTHONPYCACHEPREFIX"] = str(pycache)
+    return env
+
+
+def _run(cmd: list[str], env: dict[str, str], **kwargs) -> subprocess.CompletedProcess:
+    """``cmd`` run from the root folder: ``python -m`` and ``-c`` put the working folder first on
+    ``sys.path``, and this checkout's folder there would shadow the ``PYTHONPATH`` of another."""
+    return subprocess.run(cmd, env=env, check=True, capture_output=True, cwd="/", **kwargs)
+
+
+def _process_s(cmd: list[str], env: dict[str, str]) -> tuple[float, float]:
+    """(wall s, CPU s = user + system) of one process run to its end."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    start = time.perf_counter()
+    _run(cmd, env)
+    wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
+
+
+def interleaved(commands: dict[str, tuple[list[str], dict[str, str]]], repeats: int) -> dict[str, dict[str, float]]:
+    """Each command once per round, ``repeats`` rounds (load from other processes hits all alike);
+    per command the median wall and CPU seconds."""
+    samples: dict[str, list[tuple[float, float]]] = {name: [] for name in commands}
     for _ in range(repeats):
-        start = time.perf_counter()
-        subprocess.run(cmd, env=env, check=True, capture_output=True)
-        samples.append(time.perf_counter() - start)
-    return statistics.median(samples)
+        for name, (cmd, env) in commands.items():
+            samples[name].append(_process_s(cmd, env))
+    return {
+        name: {"wall_s": statistics.median(w for w, _ in runs), "cpu_s": statistics.median(c for _, c in runs)}
+        for name, runs in samples.items()
+    }
 
 
 def bench_checks(pipeline, stages: list[str], repeats: int) -> dict[str, float]:
@@ -64,43 +100,47 @@ def bench_checks(pipeline, stages: list[str], repeats: int) -> dict[str, float]:
     return {"outputs": outputs, "output_mb": size / 1e6, "check_s": check, "rehash_s": rehash}
 
 
-def bench_noop(units: int, repeats: int) -> dict[str, float]:
-    env = dict(os.environ, PYTHONPATH=str(ROOT / "tests"))
+def bench_noop(codes: dict[str, Path], workspace: Path | None, until: str, args) -> dict:
+    """No-op runs of each checkout in ``codes`` on the toy graph (a workspace each: their toy
+    stages' code differs) and on ``workspace`` (shared: the stages' keys must agree), interleaved
+    with ``python -c pass`` and importing the CLI."""
     with tempfile.TemporaryDirectory() as tmp:
-        toy = ["--graph", "toy_stages:STAGES", "--set", f"source.n_items={units}", "--set", "source.length=100"]
-        cmd = [sys.executable, "-m", "crossbfm.pipeline.cli", "run", *toy, "-w", tmp, "-q"]
-        subprocess.run(cmd + ["-j", "2"], env=env, check=True, capture_output=True)
-        noop_s = _timed(cmd, env, repeats)
-        python_s = _timed([sys.executable, "-c", "pass"], env, repeats)
-        import_s = _timed([sys.executable, "-c", "import crossbfm.pipeline.cli"], env, repeats)
+        tmp = Path(tmp)
+        pycache = None if args.no_bytecode_cache else tmp / "pycache"
+        python = [sys.executable, "-c", "pass"]
+        commands = {"python -c pass": (python, _env(ROOT, pycache))}
+        for label, code in codes.items():
+            env = _env(code, pycache, code / "tests")
+            toy = [*TOY, "--set", f"source.n_items={args.units}", "-w", str(tmp / f"toy-{label}")]
+            cli = [sys.executable, "-m", "crossbfm.pipeline.cli", "run", *toy, "-q"]
+            _run(cli + ["-j", "2"], env)
+            commands[f"{label}: import the CLI"] = ([sys.executable, "-c", "import crossbfm.pipeline.cli"], env)
+            commands[f"{label}: no-op run, toy"] = (cli, env)
+            if workspace is not None:
+                real = [sys.executable, "-m", "crossbfm.pipeline.cli", "run", "--until", until, "-w", str(workspace)]
+                out = _run(real, _env(code, pycache), text=True)
+                if " built " in out.stderr:
+                    raise SystemExit(f"{label}: the workspace was not up to date for it:\n{out.stderr}")
+                commands[f"{label}: no-op run --until {until}"] = (real + ["-q"], _env(code, pycache))
+        for cmd, env in commands.values():  # warm the page cache and the bytecode cache
+            _run(cmd, env)
+        timings = interleaved(commands, args.repeats)
         sys.path.insert(0, str(ROOT / "tests"))
         from crossbfm.pipeline import open_pipeline
 
-        overrides = {"source.n_items": units, "source.length": 100}
-        checks = bench_checks(
-            open_pipeline(tmp, graph="toy_stages:STAGES", overrides=overrides), ["source", "double", "total"], repeats
+        toy = open_pipeline(
+            tmp / "toy-after", graph="toy_stages:STAGES", overrides={"source.n_items": args.units, "source.length": 100}
         )
+        checks = {"toy": bench_checks(toy, ["source", "double", "total"], args.repeats)}
+        if workspace is not None:
+            real = open_pipeline(workspace)
+            checks["workspace"] = bench_checks(real, real.graph.upstream(until) + [until], args.repeats)
     return {
-        "units": units * 2 + 1,
-        "noop_run_s": noop_s,
-        "python_startup_s": python_s,
-        "cli_import_s": import_s,
-        "overhead_beyond_startup_s": noop_s - python_s,
-        **{f"toy_{k}": v for k, v in checks.items()},
+        "toy_units": 2 * args.units + 1,
+        "bytecode_cache": pycache is not None,
+        "timings": timings,
+        "checks": checks,
     }
-
-
-def bench_noop_real(workspace: Path, repeats: int) -> dict[str, float]:
-    """No-op ``pipeline run --until encoder`` on a real workspace the caller built (all cached)."""
-    from crossbfm.pipeline import open_pipeline
-
-    cmd = [sys.executable, "-m", "crossbfm.pipeline.cli", "run", "--until", "encoder", "-w", str(workspace), "-q"]
-    env = dict(os.environ)
-    subprocess.run(cmd, env=env, check=True, capture_output=True)  # must already be fresh: this is cheap
-    pipeline = open_pipeline(workspace)
-    stages = pipeline.graph.upstream("encoder") + ["encoder"]
-    checks = bench_checks(pipeline, stages, repeats)
-    return {"real_noop_run_s": _timed(cmd, env, repeats), **{f"real_{k}": v for k, v in checks.items()}}
 
 
 def bench_hash(megabytes: int, repeats: int) -> dict[str, float]:
@@ -120,22 +160,46 @@ def bench_hash(megabytes: int, repeats: int) -> dict[str, float]:
     return {"file_mb": size_mb, "ours_mb_s": size_mb / ours, "sha256sum_mb_s": size_mb / peer}
 
 
-def _check_row(prefix: str, noop: dict[str, float]) -> tuple[str, str, str, str, str]:
-    outputs, size = noop[f"{prefix}_outputs"], noop[f"{prefix}_output_mb"]
-    check, rehash = noop[f"{prefix}_check_s"], noop[f"{prefix}_rehash_s"]
-    return (
-        f"  per-output check, {outputs} outputs",
-        f"{check * 1e3:.0f} ms",
-        f"re-hash {size:.0f} MB {rehash * 1e3:.0f} ms",
-        f"x{rehash / check:.1f}",
-        "part of the no-op run",
-    )
-
-
 def _time(fn) -> float:
     start = time.perf_counter()
     fn()
     return time.perf_counter() - start
+
+
+def _rows(noop: dict, codes: dict[str, Path]) -> list[tuple[str, str, str, str, str]]:
+    timings = noop["timings"]
+    python = timings["python -c pass"]
+    rows = [("python -c pass (start-up)", f"{python['wall_s']:.3f} s", f"CPU {python['cpu_s']:.3f} s", "", "")]
+    for name, t in timings.items():
+        if name == "python -c pass":
+            continue
+        label, _, what = name.partition(": ")
+        beyond = t["wall_s"] - python["wall_s"]
+        vs = ""
+        if label == "after" and "before" in codes:
+            before = timings[f"before: {what}"]
+            vs = f"x{t['cpu_s'] / before['cpu_s']:.2f} CPU of before"
+        target = "< 1 s beyond start-up" if what.startswith("no-op") else ""
+        rows.append(
+            (
+                f"{label}: {what}",
+                f"{t['wall_s']:.3f} s",
+                f"CPU {t['cpu_s']:.3f} s (+{t['cpu_s'] - python['cpu_s']:.3f})",
+                f"+{beyond:.3f} s {vs}",
+                target,
+            )
+        )
+    for where, c in noop["checks"].items():
+        rows.append(
+            (
+                f"  per-output check, {where}: {c['outputs']} outputs",
+                f"{c['check_s'] * 1e3:.0f} ms",
+                f"re-hash {c['output_mb']:.0f} MB {c['rehash_s'] * 1e3:.0f} ms",
+                f"x{c['rehash_s'] / c['check_s']:.1f}",
+                "part of the no-op run",
+            )
+        )
+    return rows
 
 
 def main() -> None:
@@ -144,36 +208,18 @@ def main() -> None:
     parser.add_argument("--hash-mb", type=int, default=1024)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--workspace", type=Path, help="also time a no-op run on this built default workspace")
+    parser.add_argument("--until", default="encoder", help="the last stage of the no-op run on --workspace")
+    parser.add_argument(
+        "--baseline", type=Path, help="a checkout of the code before (its no-op runs interleaved with this one's)"
+    )
+    parser.add_argument("--no-bytecode-cache", action="store_true", help="every module compiled at each start")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
 
-    noop = bench_noop(args.units, args.repeats)
+    codes = {"after": ROOT} if args.baseline is None else {"before": args.baseline.resolve(), "after": ROOT}
+    noop = bench_noop(codes, args.workspace, args.until, args)
     hashing = bench_hash(args.hash_mb, max(2, args.repeats // 2))
-    if args.workspace:
-        noop.update(bench_noop_real(args.workspace, args.repeats))
-    rows = [
-        (
-            "no-op run, cached",
-            f"{noop['noop_run_s']:.3f} s",
-            f"python -c pass {noop['python_startup_s']:.3f} s",
-            f"+{noop['overhead_beyond_startup_s']:.3f} s",
-            "< 1 s beyond start-up",
-        ),
-        ("  (import crossbfm.pipeline.cli)", f"{noop['cli_import_s']:.3f} s", "", "", ""),
-        _check_row("toy", noop),
-    ]
-    if "real_noop_run_s" in noop:
-        rows.append(
-            (
-                "no-op run, default workspace",
-                f"{noop['real_noop_run_s']:.3f} s",
-                f"python -c pass {noop['python_startup_s']:.3f} s",
-                f"+{noop['real_noop_run_s'] - noop['python_startup_s']:.3f} s",
-                "< 1 s beyond start-up",
-            )
-        )
-        rows.append(_check_row("real", noop))
-    rows += [
+    rows = _rows(noop, codes) + [
         (
             "sha256 throughput",
             f"{hashing['ours_mb_s']:.0f} MB/s",
@@ -182,12 +228,18 @@ def main() -> None:
             ">= 1000 MB/s",
         ),
     ]
-    print(f"engine benchmark ({noop['units']} cached units, {hashing['file_mb']:.0f} MB file)")
-    print(f"{'measure':<34}{'crossbfm':>14}  {'peer':<28}{'ratio/delta':>12}  target")
-    for name, ours, peer, ratio, target in rows:
-        print(f"{name:<34}{ours:>14}  {peer:<28}{ratio:>12}  {target}")
+    cache = "bytecode cached" if noop["bytecode_cache"] else "no bytecode cache"
+    print(
+        f"engine benchmark ({noop['toy_units']} cached toy units, {hashing['file_mb']:.0f} MB file; {cache}; "
+        f"medians of {args.repeats} interleaved rounds; load average {' '.join(f'{x:.1f}' for x in os.getloadavg())})"
+    )
+    if args.baseline is not None:
+        print(f"before: {args.baseline}; after: {ROOT}")
+    print(f"{'measure':<44}{'wall':>10}  {'CPU (beyond start-up)':<28}{'wall beyond, ratio':>30}  target")
+    for name, wall, cpu, ratio, target in rows:
+        print(f"{name:<44}{wall:>10}  {cpu:<28}{ratio:>30}  {target}")
     if args.json:
-        args.json.write_text(json.dumps({"noop": noop, "hash": hashing}, indent=1))
+        args.json.write_text(json.dumps({"noop": noop, "hash": hashing, "load": os.getloadavg()}, indent=1))
 
 
 if __name__ == "__main__":
