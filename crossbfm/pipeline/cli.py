@@ -125,9 +125,8 @@ def show(
         console.print("; ".join(info.get("reasons", [])))
         return
     console.print(f"params: {json.dumps(info['params'], sort_keys=True)}")
-    console.print(
-        "lineage: " + ", ".join(f"{d} {k['key'][:12]}" for d, k in info["lineage"].items()) or "lineage: (source)"
-    )
+    lineage = ", ".join(f"{d} {k['key'][:12]}" for d, k in info["lineage"].items())
+    console.print(f"lineage: {lineage or '(a source stage: no inputs)'}")
     if info["metrics"]:
         table = _table("metric", "value")
         for k, v in info["metrics"].items():
