@@ -1,8 +1,9 @@
 """Engine overhead and artifact hashing throughput.
 
 1. No-op ``pipeline run`` on a fully cached workspace (the toy graph of tests/toy_stages, sized like
-   a real corpus: ``--units`` clips x 2 stages + a reduction), as wall time of the whole process,
-   against the peer ``python -c pass`` (interpreter start-up) measured in the same run.
+   a real corpus: ``--units`` clips x 2 stages + a reduction), as wall and CPU seconds of the whole
+   process, against the peer ``python -c pass`` (interpreter start-up) in the same interleaved
+   rounds, and with ``--baseline`` the same for another checkout (the code before a change).
    Target: under 1 s beyond Python start-up. Also in-process: the per-output check a run makes
    (stat against the cache: size, mtime, ctime, inode) over every published output, against the
    full re-hash ``verify`` makes. With ``--workspace``, the same on a built default workspace.
@@ -18,11 +19,29 @@ What remains is mostly importing the CLI (~0.6 s, numpy ~0.23 s of it).
 Then (no-op ``run --until encoder`` on a default workspace, load average below 1, 2 cores): 1.31 s
 wall before, 1.07-1.22 s after planning stopped importing numpy, torch, mujoco, rich and
 ``importlib.metadata`` (lazy package namespaces, versions from dist-info names, robot-model digests
-reused by stat), with Python start-up at 0.05-0.07 s: +1.0-1.15 s, so the < 1 s target is still
+reused by stat), with Python start-up at 0.05-0.07 s: +1.0-1.15 s, so the < 1 s target was still
 missed. In process: importing the CLI 0.31 s, typer's argument parsing 0.33 s (typer 0.29 coerces
 values through pydantic, which it imports then), the engine's keys and per-output checks 0.11-0.19 s.
 
-    python benchmarks/engine.py [--units 256] [--hash-mb 1024] [--json FILE]
+Then (issue 13, last item): a cached run imports neither rich (plain lines; the metrics summary
+only for built stages) nor multiprocessing (the pool's imports where a pool starts), and the
+workspace's file-digest cache (:mod:`crossbfm.pipeline.reuse`) gives each stage's code fingerprint
+and each unit that checked out while their files' stat signatures hold, so the per-output check
+reads no ``unit.json`` and no per-folder stat cache (``--workspace``'s 139 outputs: ~10 CPU ms
+instead of ~60). Measured with ``--baseline`` (main before, interleaved, 5 rounds) on a copy of
+the default workspace up to label (ingest, retarget, label: 139 units; encoder was not built yet),
+bytecode cached, at load average 10-12 on the 2 shared cores, in CPU seconds (wall is 2-3x that
+at this load): no-op ``run --until label`` 1.054 s before, 0.877 s after (x0.83), beyond the 0.088 s
+of ``python -c pass``: +0.966 s before, +0.789 s after. What remains, in process (same load):
+typer's import 0.10-0.13 s, the stage modules 0.06-0.09 s (their parameter dataclasses), typer's
+parsing 0.27-0.34 s of which pydantic's import ~0.15-0.23 s (typer 0.29.4 builds a pydantic
+TypeAdapter for every option that is not a flag, ``parser=`` options included, and no setting
+avoids it), the engine 0.08 s (0.05 s of it the retarget stage's robot configs, parsed per plan),
+the CLI's own modules 0.02-0.03 s. The < 1 s target is met in CPU seconds at this load; wall
+seconds on an idle machine were not measurable here.
+
+    python benchmarks/engine.py [--units 256] [--hash-mb 1024] [--workspace WS [--until STAGE]]
+        [--baseline CHECKOUT] [--no-bytecode-cache] [--json FILE]
 """
 
 from __future__ import annotations
