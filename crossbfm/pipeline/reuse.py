@@ -37,12 +37,17 @@ class ReuseCache(FileDigestCache):
             return None
         return entry[0] if fingerprint._signatures_match(entry[1]) else None
 
-    def remember(self, key: str, value: str, files: Iterable[Path]) -> None:
-        """Keep ``value`` under ``key`` with the stat signatures ``files`` have now."""
-        try:
-            self._put(key, [value, {str(f): fingerprint.stat_signature(os.stat(f)) for f in files}])
-        except OSError:  # a file vanished meanwhile: do not keep it
-            pass
+    def remember(self, key: str, value: str, signatures: dict[str, list[int]]) -> None:
+        """Keep ``value`` under ``key`` with the files' ``signatures`` (:func:`signatures`)."""
+        self._put(key, [value, signatures])
+
+
+def signatures(files: Iterable[Path]) -> dict[str, list[int]] | None:
+    """``{file: stat signature}``; ``None`` when one is missing."""
+    try:
+        return {str(f): fingerprint.stat_signature(os.stat(f)) for f in files}
+    except OSError:
+        return None
 
 
 def code_fingerprint(module: str, ast_cache: AstCache, cache: FileDigestCache) -> str:
@@ -64,7 +69,8 @@ def checked_out(cache: ReuseCache, key: str, files: list[Path], check: Callable[
     last found none (then remembered under ``key``)."""
     if cache.unchanged(key, files) == _INTACT:
         return []
+    before = signatures(files)  # taken before the check: a write while it reads changes them
     problems = check()
-    if not problems:
-        cache.remember(key, _INTACT, files)
+    if not problems and before is not None:
+        cache.remember(key, _INTACT, before)
     return problems
