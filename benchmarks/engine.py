@@ -38,7 +38,10 @@ parsing 0.27-0.34 s of which pydantic's import ~0.15-0.23 s (typer 0.29.4 builds
 TypeAdapter for every option that is not a flag, ``parser=`` options included, and no setting
 avoids it), the engine 0.08 s (0.05 s of it the retarget stage's robot configs, parsed per plan),
 the CLI's own modules 0.02-0.03 s. The < 1 s target is met in CPU seconds at this load; wall
-seconds on an idle machine were not measurable here.
+seconds on an idle machine were not measurable here. Without a bytecode cache
+(``--no-bytecode-cache``: ``PYTHONDONTWRITEBYTECODE`` as this sandbox sets it, every crossbfm and
+pydantic-core module compiled at each start; 3 rounds, load 10-11): +1.126 CPU s before, +0.981
+after (x0.88), at the target rather than under it.
 
     python benchmarks/engine.py [--units 256] [--hash-mb 1024] [--workspace WS [--until STAGE]]
         [--baseline CHECKOUT] [--no-bytecode-cache] [--json FILE]
