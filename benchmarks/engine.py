@@ -37,8 +37,10 @@ typer's import 0.10-0.13 s, the stage modules 0.06-0.09 s (their parameter datac
 parsing 0.27-0.34 s of which pydantic's import ~0.15-0.23 s (typer 0.29.4 builds a pydantic
 TypeAdapter for every option that is not a flag, ``parser=`` options included, and no setting
 avoids it), the engine 0.08 s (0.05 s of it the retarget stage's robot configs, parsed per plan),
-the CLI's own modules 0.02-0.03 s. The < 1 s target is met in CPU seconds at this load; wall
-seconds on an idle machine were not measurable here. Without a bytecode cache
+the CLI's own modules 0.02-0.03 s. Again at load 5 (5 rounds): +0.995 CPU s before, +0.813 after
+(x0.83), wall +1.69 s before, +1.47 s after (wall is still ~1.8x CPU on 2 cores at load 5). The
+< 1 s target is met in CPU seconds, by ~0.2 s; wall seconds on an idle machine could not be
+measured here (the machine never went below load 4). Without a bytecode cache
 (``--no-bytecode-cache``: ``PYTHONDONTWRITEBYTECODE`` as this sandbox sets it, every crossbfm and
 pydantic-core module compiled at each start; 3 rounds, load 10-11): +1.126 CPU s before, +0.981
 after (x0.88), at the target rather than under it.
