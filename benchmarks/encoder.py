@@ -33,8 +33,8 @@ os.environ["OPENBLAS_NUM_THREADS"] = "1"  # before numpy loads OpenBLAS: the fas
 
 import argparse
 import dataclasses
-import json
 import math
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -42,11 +42,14 @@ from pathlib import Path
 import numpy as np
 import torch
 from rich.console import Console
-from rich.table import Table
 
+from crossbfm.distributed import DataParallel
 from crossbfm.encoder import CrossEmbodimentEncoder, EncoderConfig, MultiRobotWindowDataset, StreamingEncoder
 from crossbfm.encoder.synthetic import synthetic_corpus
 from crossbfm.encoder.train import TrainConfig, resolve_device, train_epoch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import figure_table, matmul_flops_per_s, mfu_row, sync, write_figures  # noqa: E402
 
 LAFAN_FRAMES = 496_672
 PAPER_EPOCHS = 400
@@ -65,23 +68,6 @@ def forward_flops_per_window(config: EncoderConfig, frames: int) -> float:
     return 2.0 * frames * (matmul + attention)
 
 
-def matmul_flops_per_s(device: torch.device, size: int = 2048, repeats: int = 8) -> float:
-    a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
-    for _ in range(2):
-        a @ b
-    _sync(device)
-    start = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    _sync(device)
-    return repeats * 2.0 * size**3 / (time.perf_counter() - start)
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-
-
 def training_step_s(robots: int, steps: int, device: torch.device, model_config: EncoderConfig | None = None) -> float:
     """Seconds per optimisation step of 22 windows x ``robots`` robots (default model: H = 256)."""
     config = TrainConfig(device=device.type)
@@ -93,11 +79,12 @@ def training_step_s(robots: int, steps: int, device: torch.device, model_config:
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     data = MultiRobotWindowDataset(corpus, corpus.robots, corpus.full_spans(), window_frames=64, seed=0)
     batches = [b for b in data.batches(0, config.batch_windows) if len(b.features) == 22 * robots][: steps + 1]
-    train_epoch(model, optimizer, batches[:1], config, device)  # warm-up
-    _sync(device)
+    alone = DataParallel(device=device)  # one process, no process group
+    train_epoch(model, optimizer, batches[:1], config, alone, robots)  # warm-up
+    sync(device)
     start = time.perf_counter()
-    train_epoch(model, optimizer, batches[1:], config, device)
-    _sync(device)
+    train_epoch(model, optimizer, batches[1:], config, alone, robots)
+    sync(device)
     return (time.perf_counter() - start) / len(batches[1:])
 
 
@@ -233,9 +220,10 @@ def context_comparison(workspace: Path, epochs: int) -> dict[str, dict]:
 
 
 def print_context(context: dict[str, dict], epochs: int) -> None:
-    table = Table(title=f"context on the embedded default (unified encoder, {epochs} epochs each, validation clips)")
-    for column in ("measure", "before: absolute, restarting", "after: rotary, sliding", "after - before"):
-        table.add_column(column)
+    table = figure_table(
+        f"context on the embedded default (unified encoder, {epochs} epochs each, validation clips)",
+        ("measure", "before: absolute, restarting", "after: rotary, sliding", "after - before"),
+    )
     before, after = context["before"], context["after"]
     rows = [
         ("validation alignment", before["alignment_mean"], after["alignment_mean"]),
@@ -278,9 +266,10 @@ def main() -> None:
         "torch_threads": torch.get_num_threads(),
         "robots": args.robots,
     }
-    table = Table(title=f"encoder (H=256, batch 22 windows x {args.robots} robots x 64 frames) on {device}")
-    for column in ("measure", "value", "peer / target", "ratio"):
-        table.add_column(column)
+    table = figure_table(
+        f"encoder (H=256, batch 22 windows x {args.robots} robots x 64 frames) on {device}",
+        ("measure", "value", "peer / target", "ratio"),
+    )
     if not args.stream_only:
         peak = matmul_flops_per_s(device)
         step_s = training_step_s(args.robots, args.steps, device)
@@ -298,12 +287,7 @@ def main() -> None:
             "paper_budget_hours": paper_h,
         }
         table.add_row("train windows/s", f"{22 / step_s:.1f}", f"robot-windows/s {22 * args.robots / step_s:.1f}", "")
-        table.add_row(
-            "model FLOP/s (train)",
-            f"{achieved / 1e9:.1f} G",
-            f"matmul {peak / 1e9:.1f} G",
-            f"MFU {achieved / peak:.2f}",
-        )
+        table.add_row(*mfu_row(achieved, peak))
         table.add_row("paper 400 epochs LAFAN1", f"{paper_h:.1f} h", f"{PAPER_EPOCHS * steps_per_epoch} steps", "")
     streams = {
         "stream_1_stream": streaming_ms(1),
@@ -341,8 +325,7 @@ def main() -> None:
         figures["context"] = context_comparison(args.workspace, args.epochs)
         figures["context_epochs"] = args.epochs
         print_context(figures["context"], args.epochs)
-    if args.json is not None:
-        args.json.write_text(json.dumps(figures, indent=1, sort_keys=True) + "\n")
+    write_figures(args.json, figures)
 
 
 if __name__ == "__main__":

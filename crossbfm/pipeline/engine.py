@@ -14,6 +14,7 @@ Every operation here is also a CLI command (:mod:`crossbfm.pipeline.cli`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -23,24 +24,18 @@ from typing import Any
 from crossbfm.errors import ConfigError, StageFailedError, StageNotImplementedError
 from crossbfm.pipeline.config import CONFIG_FILE_NAME, resolve_params, run_settings
 from crossbfm.pipeline.executor import UnitTask, open_executor, stage_path
-from crossbfm.pipeline.fingerprint import (
-    AstCache,
-    FileDigestCache,
-    code_fingerprint,
-    code_modules,
-    content_key,
-    library_versions,
-    use_file_digests,
-)
+from crossbfm.pipeline.fingerprint import AstCache, code_modules, content_key, library_versions, use_file_digests
 from crossbfm.pipeline.records import DamagedRecordError
 from crossbfm.pipeline.registry import StageGraph, default_graph
 from crossbfm.pipeline.reporting import Reporter, SilentReporter
+from crossbfm.pipeline.reuse import ReuseCache, checked_out, code_fingerprint
 from crossbfm.pipeline.stage import Params, StageContext, StageEntry, UnitRecord, UnitSpec
 from crossbfm.pipeline.store import (
     CODE_CACHE_NAME,
     DEFAULT_WORKSPACE,
     FILE_CACHE_NAME,
     MANIFEST_NAME,
+    UNIT_RECORD_NAME,
     Store,
     check_outputs,
     hash_outputs,
@@ -94,7 +89,7 @@ class Pipeline:
         self.params: dict[str, Params] = resolve_params(self.graph, self.config_file, overrides)
         self._components: dict[str, dict[str, Any]] = {}
         self._ast_cache = AstCache(self.workspace / CODE_CACHE_NAME)
-        self._file_cache = FileDigestCache(self.workspace / FILE_CACHE_NAME)
+        self._file_cache = ReuseCache(self.workspace / FILE_CACHE_NAME)
         self._unit_base_keys: dict[str, str] = {}
 
     # ---------------------------------------------------------------- keys
@@ -102,14 +97,14 @@ class Pipeline:
         """Everything the stage key is made of (memoised per pipeline object)."""
         if name not in self._components:
             stage_cls = self.graph[name]
+            use_file_digests(self._file_cache)
             base = {
                 "stage": name,
-                "code": code_fingerprint(stage_cls.__module__, self._ast_cache),
+                "code": code_fingerprint(stage_cls.__module__, self._ast_cache, self._file_cache),
                 "params": self.params[name].to_json(),
                 "libraries": library_versions(stage_cls.libraries),
             }
             base["inputs"] = {dep: self.key(dep) for dep in self.graph[name].inputs}
-            use_file_digests(self._file_cache)
             base["fingerprint"] = dict(self.graph[name]().fingerprint(self.params[name]))
             self._components[name] = base
             self._ast_cache.save()
@@ -179,10 +174,23 @@ class Pipeline:
         if bad:
             damaged[f"{entry.stage}/{entry.key[:12]}"] = bad
         for unit in entry.manifest["units"]:
-            bad = self.unit_problems(entry.stage, unit["key"], rehash)
+            if rehash:
+                bad = self.unit_problems(entry.stage, unit["key"], rehash=True)
+            else:
+                bad = self._listed_unit_problems(entry, unit)
             if bad:
                 damaged[f"{entry.stage}/units/{unit['name']}"] = bad
+        self._file_cache.save()
         return damaged
+
+    def _listed_unit_problems(self, entry: StageEntry, unit: Mapping[str, Any]) -> list[str]:
+        """:meth:`unit_problems` of a unit ``entry`` lists, without reading the unit's records
+        while its ``unit.json`` and the outputs the manifest lists for it are unchanged since
+        they last checked out (:func:`crossbfm.pipeline.reuse.checked_out`)."""
+        folder = self.store.unit_dir(entry.stage, unit["key"])
+        files = [folder / UNIT_RECORD_NAME, *(folder / out["path"] for out in unit["outputs"])]
+        check = functools.partial(self.unit_problems, entry.stage, unit["key"], folder=folder)
+        return checked_out(self._file_cache, f"intact unit {folder}", files, check)
 
     def state(self, name: str) -> StageState:
         stage_cls = self.graph[name]
