@@ -81,6 +81,16 @@ class DataParallel:
             dist.barrier()
 
 
+def process_group_backend(device: torch.device) -> str:
+    """The ``torch.distributed`` backend for training on ``device``: NCCL on CUDA, else gloo."""
+    return "nccl" if device.type == "cuda" else "gloo"
+
+
+def unwrapped(model: nn.Module) -> nn.Module:
+    """The trained module itself, whether or not :meth:`DataParallel.wrap` put DDP around it."""
+    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
+
+
 @contextmanager
 def data_parallel(device: torch.device) -> Iterator[DataParallel]:
     """Join the ``torchrun`` process group if there is one (left again on the way out).
@@ -104,7 +114,7 @@ def data_parallel(device: torch.device) -> Iterator[DataParallel]:
             )
         device = torch.device("cuda", local_rank)
         torch.cuda.set_device(device)
-    dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    dist.init_process_group(backend=process_group_backend(device))
     try:
         yield DataParallel(rank, world_size, device)
     finally:

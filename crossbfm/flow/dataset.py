@@ -10,7 +10,7 @@ uniformly, then a start uniformly; clips shorter than ``H`` frames are left out.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,14 +83,19 @@ class ChunkBatch:
     condition: FlowCondition
 
     def to(self, device: torch.device) -> ChunkBatch:
+        return self._each(lambda v: v.to(device))
+
+    def rows(self, chunks: slice) -> ChunkBatch:
+        """The ``chunks`` of the batch (a data-parallel process's share)."""
+        return self._each(lambda v: v[chunks])
+
+    def _each(self, change: Callable[[torch.Tensor], torch.Tensor]) -> ChunkBatch:
+        """``change`` applied to the targets and every given condition tensor."""
         c = self.condition
-        moved = FlowCondition(
-            *(
-                None if v is None else v.to(device)
-                for v in (c.mode, c.history, c.history_valid, c.motion, c.motion_valid)
-            )
+        changed = FlowCondition(
+            *(None if v is None else change(v) for v in (c.mode, c.history, c.history_valid, c.motion, c.motion_valid))
         )
-        return ChunkBatch(self.target.to(device), moved)
+        return ChunkBatch(change(self.target), changed)
 
 
 class ChunkSampler:

@@ -12,6 +12,12 @@ An *epoch* here is ``steps_per_epoch`` optimisation steps (chunks are drawn at r
 no pass over the data); the resumable checkpoint (:mod:`crossbfm.encoder.checkpoint`) is written
 after each one. Everything random in step ``s`` derives from ``(seed, s)``, so a run resumed after
 epoch ``k`` repeats the uninterrupted run exactly.
+
+Under ``torchrun`` the same function trains data-parallel (:mod:`crossbfm.distributed`): every one
+of the ``W`` processes draws the same global batch of ``W x batch_chunks`` chunks with their noise,
+times and dropout, and computes the loss on its share, so ``W`` processes follow one process with
+``W`` times the batch; the checkpoint records the global batch and resumes under any world size
+that keeps it.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from crossbfm.distributed import DataParallel, data_parallel, unwrapped
 from crossbfm.encoder.checkpoint import load_training_state, save_training_state
 from crossbfm.encoder.train import epoch_progress, resolve_device
 from crossbfm.errors import ConfigError
@@ -80,17 +87,26 @@ def seeded_generator(*entropy: int) -> torch.Generator:
 
 
 def flow_matching_loss(
-    model: VelocityField, batch: ChunkBatch, generator: torch.Generator, condition_dropout: float
+    model: torch.nn.Module,
+    batch: ChunkBatch,
+    generator: torch.Generator,
+    condition_dropout: float,
+    rows: slice = slice(None),
 ) -> torch.Tensor:
-    """Conditional flow-matching loss of one batch (on the model's device; randomness from ``generator``)."""
-    device = batch.target.device
+    """Conditional flow-matching loss of ``rows`` of one batch (randomness from ``generator``).
+
+    ``model`` is the velocity field (or DDP around it); ``generator`` draws the noise, times and
+    dropout of every chunk of ``batch``, so each data-parallel process takes its ``rows`` of the
+    same draws; the loss is computed on the model's device."""
+    device = next(model.parameters()).device
     count = len(batch.target)
-    noise = torch.randn(batch.target.shape, generator=generator).to(device)
-    t = torch.sigmoid(torch.randn(count, generator=generator)).to(device)
-    keep = (torch.rand(3, count, generator=generator) >= condition_dropout).to(device)
+    noise = torch.randn(batch.target.shape, generator=generator)[rows].to(device)
+    t = torch.sigmoid(torch.randn(count, generator=generator))[rows].to(device)
+    keep = (torch.rand(3, count, generator=generator) >= condition_dropout)[:, rows].to(device)
+    batch = batch.rows(rows).to(device)
     t_ = t[:, None, None]
     z_t = (1.0 - t_) * noise + t_ * batch.target
-    condition = batch.condition.dropped(keep[0], keep[1], keep[2], model.config.null_mode)
+    condition = batch.condition.dropped(keep[0], keep[1], keep[2], unwrapped(model).config.null_mode)
     velocity = model(z_t, t, condition)
     return torch.mean((velocity - (batch.target - noise)) ** 2)
 
@@ -121,7 +137,20 @@ def train_flow(
     A checkpoint is resumed when its model and training configuration and training clips match
     (else :class:`InputError`); give each corpus its own ``run_dir`` (the stage keys it by content).
     """
-    device = resolve_device(config.device, "flow")
+    with data_parallel(resolve_device(config.device, "flow")) as parallel:
+        return _train_flow(corpus, model_config, config, run_dir, parallel, progress, on_epoch_end)
+
+
+def _train_flow(
+    corpus: FlowCorpus,
+    model_config: FlowConfig,
+    config: FlowTrainConfig,
+    run_dir: Path,
+    parallel: DataParallel,
+    progress: bool,
+    on_epoch_end: Callable[[dict[str, Any]], None] | None,
+) -> FlowTrainResult:
+    device = parallel.device
     torch.manual_seed(config.seed)
     model = VelocityField(model_config).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
@@ -146,7 +175,8 @@ def train_flow(
     )
     configs = {
         "model_config": model_config.to_json(),
-        "train_config": config.to_json(),
+        # the global batch: a checkpoint resumes under another world size with the same one
+        "train_config": dataclasses.replace(config, batch_chunks=config.batch_chunks * parallel.world_size).to_json(),
         "data": json.dumps({"train_clips": list(sampler.clips)}),
     }
     checkpoint = run_dir / CHECKPOINT_NAME
@@ -154,25 +184,32 @@ def train_flow(
     if checkpoint.exists():
         first_epoch, history = load_training_state(checkpoint, model, optimizer, configs=configs)
     model.train()
-    with epoch_progress(progress, config.epochs, first_epoch, "flow") as advance:
+    trained = parallel.wrap(model)
+    global_batch = config.batch_chunks * parallel.world_size
+    with epoch_progress(progress and parallel.is_main, config.epochs, first_epoch, "flow") as advance:
         for epoch in range(first_epoch, config.epochs):
             total = 0.0
             for step in range(epoch * config.steps_per_epoch, (epoch + 1) * config.steps_per_epoch):
-                picks = sampler.draw(np.random.default_rng([config.seed, TRAIN_STREAM, step]), config.batch_chunks)
-                batch = sampler.batch(picks).to(device)
+                picks = sampler.draw(np.random.default_rng([config.seed, TRAIN_STREAM, step]), global_batch)
+                batch = sampler.batch(picks)
+                generator = seeded_generator(config.seed, TRAIN_STREAM, step)
                 loss = flow_matching_loss(
-                    model, batch, seeded_generator(config.seed, TRAIN_STREAM, step), config.condition_dropout
+                    trained, batch, generator, config.condition_dropout, parallel.share(global_batch)
                 )
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip_norm)
                 optimizer.step()
                 total += float(loss.detach())
-            record: dict[str, Any] = {"epoch": epoch + 1, "train_loss": total / config.steps_per_epoch}
+            # each rank's mean is over an equal share, so the mean of the ranks' is the global one
+            mean_loss = float(parallel.all_sum(torch.tensor(total, dtype=torch.float64))) / (parallel.world_size * config.steps_per_epoch)
+            record: dict[str, Any] = {"epoch": epoch + 1, "train_loss": mean_loss}
             if held_out is not None:
                 record["held_out_loss"] = held_out_loss(model, held_out, config, device)
             history.append(record)
-            save_training_state(checkpoint, model, optimizer, epoch=epoch + 1, history=history, configs=configs)
+            if parallel.is_main:
+                save_training_state(checkpoint, model, optimizer, epoch=epoch + 1, history=history, configs=configs)
+            parallel.barrier()
             advance(record["train_loss"])
             if on_epoch_end is not None:
                 on_epoch_end(record)

@@ -21,7 +21,16 @@ from typing import Annotated
 import typer
 
 from crossbfm.errors import IntegrityError
-from crossbfm.pipeline.cli_options import ConfigFile, Graph, Last, Quiet, Sets, Workspace, open_from_options
+from crossbfm.pipeline.cli_options import (
+    ConfigFile,
+    Graph,
+    Last,
+    Quiet,
+    Sets,
+    Workspace,
+    open_from_options,
+    processes_overrides,
+)
 from crossbfm.pipeline.config import params_to_toml
 from crossbfm.pipeline.store import DEFAULT_WORKSPACE
 
@@ -58,6 +67,14 @@ def run(
     ray_address: Annotated[
         str | None, typer.Option(help="host:port of a running Ray cluster (default: start one on this machine).")
     ] = None,
+    nproc: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="Data-parallel processes per training unit (encoder, flow), launched with torchrun; "
+            "sets STAGE.processes for each stage that has it (batch sizes are per process).",
+        ),
+    ] = None,
     workspace: Workspace = DEFAULT_WORKSPACE,
     config: ConfigFile = None,
     set_: Sets = None,
@@ -67,7 +84,8 @@ def run(
     """Bring stages up to date, skipping everything whose content key is already in the store."""
     from crossbfm.pipeline.reporting import RichReporter, summarize_metrics
 
-    pipeline = open_from_options(workspace, config, set_, graph)
+    processes = {} if nproc is None else processes_overrides(graph, nproc)
+    pipeline = open_from_options(workspace, config, set_, graph, command_overrides=processes)
     report = pipeline.run(
         until=until,
         from_=from_,

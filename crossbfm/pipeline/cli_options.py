@@ -68,3 +68,19 @@ def _open_last(workspace: Path, config: Path | None, sets: list[str] | None, gra
     if unknown:
         raise ConfigError(f"--last: the last run had stages {unknown} that this graph lacks (another --graph?)")
     return open_pipeline(workspace, None, overrides, graph)
+
+
+def processes_overrides(graph: Any, processes: int) -> dict[str, Any]:
+    """``{"stage.processes": processes}`` for each stage of the graph (``--graph``, else the default)
+    whose parameters have ``processes``: the stages that train data-parallel (``run --nproc``)."""
+    import dataclasses
+
+    from crossbfm.pipeline.api import load_graph
+    from crossbfm.pipeline.registry import default_graph
+
+    stages = (load_graph(graph) or default_graph()).stages
+    return {
+        f"{stage.name}.processes": processes
+        for stage in stages
+        if "processes" in {f.name for f in dataclasses.fields(stage.Params)}
+    }

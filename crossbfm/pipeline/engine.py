@@ -14,6 +14,7 @@ Every operation here is also a CLI command (:mod:`crossbfm.pipeline.cli`).
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -241,6 +242,7 @@ class Pipeline:
     ) -> RunReport:
         """Bring stages up to date (see the CLI's ``run`` for the meaning of the options).
         ``executor`` / ``ray_address`` override the configuration file's (see :mod:`crossbfm.pipeline.config`)."""
+        refuse_torchrun_launch()
         reporter = reporter or SilentReporter()
         selected = self._select(until, from_, only)
         for name in force:
@@ -478,6 +480,18 @@ class Pipeline:
         from crossbfm.pipeline.upkeep import collect_garbage
 
         return collect_garbage(self, dry_run=dry_run, wait=wait)
+
+
+def refuse_torchrun_launch() -> None:
+    """A run is planned and published by one driver: started by ``torchrun``, every rank would run
+    the whole pipeline. Data-parallel stages launch torchrun per unit themselves."""
+    world_size = os.environ.get("WORLD_SIZE", "1")
+    if world_size != "1":
+        raise ConfigError(
+            f"pipeline run was started by torchrun (WORLD_SIZE={world_size}); start it once and give the "
+            "training stages their processes instead (run --nproc N, or --set encoder.processes=N): "
+            "each training unit then launches its own torchrun group"
+        )
 
 
 def explain_change(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:

@@ -4,7 +4,9 @@ An executor receives picklable :class:`UnitTask` objects and yields :class:`Unit
 finish, in any order. The work itself is :func:`execute_unit`, which runs the stage's
 ``run_unit`` into a temp folder, hashes every file, and publishes the unit atomically; an executor
 only decides where that function runs: :mod:`crossbfm.pipeline.ray_executor` submits it as a Ray
-task over a workspace on a shared file system. :func:`open_executor` picks one from the run settings.
+task over a workspace on a shared file system. A unit of a data-parallel stage
+(:meth:`~crossbfm.pipeline.stage.Stage.processes` > 1) runs as a torchrun group wherever its
+``execute_unit`` runs (:mod:`crossbfm.pipeline.torchrun`). :func:`open_executor` picks one from the run settings.
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ def execute_unit(task: UnitTask) -> UnitOutcome:
         stage = load_stage(task.stage_path)
         scratch_dir = store.scratch_dir(stage.name, task.key)
         context = dataclasses.replace(task.context, scratch_dir=scratch_dir)
-        metrics = dict(stage.run_unit(context, task.spec, tmp_dir) or {})
+        metrics = _run_unit(stage, task, context, store, tmp_dir)
         try:
             canonical_json(metrics)
         except (TypeError, ValueError) as exc:
@@ -91,6 +93,21 @@ def execute_unit(task: UnitTask) -> UnitOutcome:
         store.discard(tmp_dir)
         detail = "".join(traceback.format_exception(exc)[-6:])
         return UnitOutcome(task, None, f"{type(exc).__name__}: {exc}\n{detail}", unexpected=True)
+
+
+def _run_unit(stage: Stage, task: UnitTask, context: StageContext, store: Store, out_dir: Path) -> dict[str, Any]:
+    """The unit's metrics, its files written to ``out_dir``: here, or in a torchrun group of the
+    stage's data-parallel processes (:mod:`crossbfm.pipeline.torchrun`)."""
+    processes = stage.processes(context.params)
+    if processes <= 1:
+        return dict(stage.run_unit(context, task.spec, out_dir) or {})
+    from crossbfm.pipeline.torchrun import run_unit_data_parallel
+
+    job_dir = store.new_tmp_dir(f"torchrun-{task.key[:16]}")
+    try:
+        return run_unit_data_parallel(task.stage_path, context, task.spec, out_dir, job_dir, processes)
+    finally:
+        store.discard(job_dir)
 
 
 class Executor(Protocol):

@@ -90,6 +90,12 @@ class UnitResources:
     cpus: float = 1.0
     gpus: float = 0.0
 
+    @classmethod
+    def training(cls, threads: int, processes: int, device: str) -> UnitResources:
+        """A training unit's: ``processes`` data-parallel processes of ``threads`` CPU threads
+        each and, unless ``device`` is ``"cpu"``, one GPU each."""
+        return cls(cpus=threads * processes, gpus=0 if device == "cpu" else processes)
+
     def __post_init__(self) -> None:
         if self.cpus <= 0 or self.gpus < 0:
             raise ValueError(f"unit resources need cpus > 0 and gpus >= 0, got {self}")
@@ -198,6 +204,13 @@ class Stage:
     def resources(self, params: Params) -> UnitResources:
         """What each unit occupies under ``params`` (default :attr:`unit_resources`)."""
         return self.unit_resources
+
+    def processes(self, params: Params) -> int:
+        """Data-parallel processes each unit trains with (default 1: the unit runs in one process).
+        ``N > 1`` runs :meth:`run_unit` in each of ``N`` torchrun processes, which must train
+        through :mod:`crossbfm.distributed`; rank 0's folder is published
+        (:mod:`crossbfm.pipeline.torchrun`). ``N`` changes the result, so it must be a parameter."""
+        return 1
 
     def validate(self, ctx: StageContext) -> None:
         """Check everything that can be checked before work starts (raise ``CrossBFMError``)."""

@@ -76,6 +76,9 @@ class EncoderParams(Params):
     device: Literal["auto", "cpu", "cuda"] = "auto"
     threads: int = 2
     """CPU threads for training and inference; results are byte-identical for equal values."""
+    processes: int = 1
+    """Data-parallel training processes per variant (torchrun; gloo on CPU, NCCL with one GPU each).
+    ``batch_windows`` is per process: N processes follow one with ``N x batch_windows``."""
     robots: tuple[str, ...] = ()
     """Robots to use (empty: every robot of the align stage)."""
     unified: bool = True
@@ -103,11 +106,15 @@ class EncoderStage(Stage):
     unit_scoped_params = VARIANT_PARAMS
 
     def resources(self, params: EncoderParams) -> UnitResources:
-        return UnitResources(cpus=params.threads, gpus=0 if params.device == "cpu" else 1)
+        return UnitResources.training(params.threads, params.processes, params.device)
+
+    def processes(self, params: EncoderParams) -> int:
+        return params.processes
 
     def validate(self, ctx: StageContext) -> None:
         self._variants(ctx)
         encoder_configs(ctx.params)
+        check_processes(ctx.params.processes, self.name)
 
     def units(self, ctx: StageContext) -> Sequence[UnitSpec]:
         align_units = ctx.input("align").unit_names
@@ -243,6 +250,11 @@ def encoder_configs(p: EncoderParams) -> tuple[EncoderConfig, TrainConfig]:
         device=p.device,
     )
     return model, train
+
+
+def check_processes(processes: int, stage: str) -> None:
+    if processes < 1:
+        raise ConfigError(f"{stage}.processes={processes} must be >= 1 (1: train in one process)")
 
 
 def _split_align_unit(name: str) -> tuple[str, str]:

@@ -22,7 +22,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 from crossbfm.errors import ConfigError, InputError
-from crossbfm.pipeline.stage import Params, Stage, StageContext, UnitRecord, UnitSpec, unit_name
+from crossbfm.pipeline.stage import Params, Stage, StageContext, UnitRecord, UnitResources, UnitSpec, unit_name
+from crossbfm.stages.encoder import check_processes
 
 if TYPE_CHECKING:
     from crossbfm.flow.dataset import FlowCorpus
@@ -74,6 +75,9 @@ class FlowParams(Params):
     device: Literal["auto", "cpu", "cuda"] = "auto"
     threads: int = 2
     """CPU threads for training and sampling; results are byte-identical for equal values."""
+    processes: int = 1
+    """Data-parallel training processes (torchrun; gloo on CPU, NCCL with one GPU each).
+    ``batch_chunks`` is per process: N processes follow one with ``N x batch_chunks``."""
 
 
 def budget(p: FlowParams) -> FlowBudget:
@@ -127,9 +131,16 @@ class FlowStage(Stage):
     libraries = ("numpy", "torch", "safetensors", "mcap", "protobuf")
     description = "latent generator: conditional rectified flow over latent chunks (mode, history, motion)"
 
+    def resources(self, params: FlowParams) -> UnitResources:
+        return UnitResources.training(params.threads, params.processes, params.device)
+
+    def processes(self, params: FlowParams) -> int:
+        return params.processes
+
     def validate(self, ctx: StageContext) -> None:
         flow_configs(ctx.params, ())
         self._motion_units(ctx)
+        check_processes(ctx.params.processes, self.name)
 
     def units(self, ctx: StageContext) -> Sequence[UnitSpec]:
         return [
