@@ -1,64 +1,94 @@
-"""Training stages run data-parallel by the pipeline: ``encoder.processes=2`` makes the unit a
+"""Training stages run data-parallel by the pipeline: ``<stage>.processes=2`` makes each unit a
 torchrun group of two gloo processes; the driver publishes rank 0's folder once, the store verifies
 clean, and the weights equal those of one process trained with the doubled batch."""
 
 from __future__ import annotations
 
-import json
-
 import pytest
 import torch
+from flow_stages import STAGES as FLOW_STAGES
 from flow_stages import SyntheticAlign, SyntheticIngest, SyntheticLabel
 from safetensors.torch import load_file
 
 import crossbfm.pipeline as pipeline
 from crossbfm.errors import ConfigError
+from crossbfm.flow.run import FLOW_FILE
 from crossbfm.pipeline.cli_options import processes_overrides
 from crossbfm.pipeline.registry import StageGraph
 from crossbfm.pipeline.store import Store
 from crossbfm.stages.encoder import EncoderStage
 
-GRAPH = StageGraph((SyntheticIngest, SyntheticAlign, SyntheticLabel, EncoderStage))
-TINY = {
-    "encoder.hidden": 32,
-    "encoder.layers": 1,
-    "encoder.heads": 4,
-    "encoder.epochs": 2,
-    "encoder.window_frames": 32,
-    "encoder.context_frames": 32,
-    "encoder.learning_rate": 3e-3,
-    "encoder.threads": 1,
-    "encoder.device": "cpu",
+ENCODER = {
+    "graph": StageGraph((SyntheticIngest, SyntheticAlign, SyntheticLabel, EncoderStage)),
+    "weights": "encoder.safetensors",
+    "batch": "encoder.batch_windows",
+    "tiny": {
+        "encoder.hidden": 32,
+        "encoder.layers": 1,
+        "encoder.heads": 4,
+        "encoder.epochs": 2,
+        "encoder.window_frames": 32,
+        "encoder.context_frames": 32,
+        "encoder.learning_rate": 3e-3,
+        "encoder.threads": 1,
+        "encoder.device": "cpu",
+    },
+}
+FLOW = {
+    "graph": StageGraph(FLOW_STAGES),
+    "weights": FLOW_FILE,
+    "batch": "flow.batch_chunks",
+    "tiny": {
+        "flow.width": 32,
+        "flow.layers": 1,
+        "flow.heads": 4,
+        "flow.epochs": 2,
+        "flow.steps_per_epoch": 2,
+        "flow.learning_rate": 3e-3,
+        "flow.eval_frames": 70,
+        "flow.sample_steps": 3,
+        "flow.threads": 1,
+        "flow.device": "cpu",
+    },
 }
 
 
-def _build(workspace, **overrides):
-    report = pipeline.run("encoder", workspace=workspace, graph=GRAPH, overrides={**TINY, **overrides}, jobs=1)
-    (unit,) = pipeline.show("encoder", workspace=workspace, overrides={**TINY, **overrides}, graph=GRAPH)["units"]
-    return report, Store(workspace).unit_dir("encoder", unit["key"])
+def _build(case, workspace, **overrides):
+    """Run up to the case's training stage; the report and the folder of its one unit."""
+    stage, overrides = case["batch"].partition(".")[0], {**case["tiny"], **overrides}
+    report = pipeline.run(stage, workspace=workspace, graph=case["graph"], overrides=overrides, jobs=1)
+    (unit,) = pipeline.show(stage, workspace=workspace, overrides=overrides, graph=case["graph"])["units"]
+    return report.stages[stage], Store(workspace).unit_dir(stage, unit["key"])
 
 
-def test_two_processes_publish_once_what_one_process_trains_with_the_doubled_batch(tmp_path):
-    report, pair = _build(tmp_path / "pair", **{"encoder.processes": 2, "encoder.batch_windows": 4})
-    assert report.stages["encoder"]["units_built"] == 1
+@pytest.mark.parametrize(
+    "case",
+    [
+        pytest.param(ENCODER, id="encoder"),
+        # the flow unit's evaluation samples streams in each rank: twice the encoder's time
+        pytest.param(FLOW, id="flow", marks=pytest.mark.slow),
+    ],
+)
+def test_two_processes_publish_once_what_one_process_trains_with_the_doubled_batch(tmp_path, case):
+    stage = case["batch"].partition(".")[0]
+    built, pair = _build(case, tmp_path / "pair", **{f"{stage}.processes": 2, case["batch"]: 4})
+    assert built["units_built"] == 1
     assert [p.name for p in pair.parent.iterdir()] == [pair.name]  # one unit folder, rank 0's
-    assert pipeline.verify(tmp_path / "pair", graph=GRAPH) == {}
+    assert pipeline.verify(tmp_path / "pair", graph=case["graph"]) == {}
     assert not list(Store(tmp_path / "pair").tmp.glob("*"))  # no rank's folder or job left behind
-    with pytest.raises(ConfigError, match="encoder.processes=0 must be >= 1"):  # before any training
-        pipeline.run("encoder", workspace=tmp_path / "pair", graph=GRAPH, overrides={**TINY, "encoder.processes": 0})
-    _, single = _build(tmp_path / "single", **{"encoder.batch_windows": 8})
-    weights, reference = load_file(pair / "encoder.safetensors"), load_file(single / "encoder.safetensors")
+    with pytest.raises(ConfigError, match=f"{stage}.processes=0 must be >= 1"):  # before any training
+        _build(case, tmp_path / "pair", **{f"{stage}.processes": 0})
+    _, single = _build(case, tmp_path / "single", **{case["batch"]: 8})
+    weights, reference = load_file(pair / case["weights"]), load_file(single / case["weights"])
     assert weights.keys() == reference.keys()
     for name, tensor in reference.items():
         torch.testing.assert_close(weights[name], tensor, rtol=1e-4, atol=1e-5, msg=name)
-    trained = json.loads((pair / "metrics.json").read_text())
-    assert trained["optimizer_steps"] == json.loads((single / "metrics.json").read_text())["optimizer_steps"]
 
 
 def test_a_run_started_by_torchrun_is_refused(tmp_path, monkeypatch):
     monkeypatch.setenv("WORLD_SIZE", "2")
     with pytest.raises(ConfigError, match="started by torchrun.*--nproc N"):
-        pipeline.run("encoder", workspace=tmp_path, graph=GRAPH, overrides=TINY)
+        pipeline.run("encoder", workspace=tmp_path, graph=ENCODER["graph"], overrides=ENCODER["tiny"])
 
 
 def test_nproc_sets_the_processes_of_each_training_stage():

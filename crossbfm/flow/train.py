@@ -202,7 +202,8 @@ def _train_flow(
                 optimizer.step()
                 total += float(loss.detach())
             # each rank's mean is over an equal share, so the mean of the ranks' is the global one
-            mean_loss = float(parallel.all_sum(torch.tensor(total, dtype=torch.float64))) / (parallel.world_size * config.steps_per_epoch)
+            rank_loss = torch.tensor(total / config.steps_per_epoch, dtype=torch.float64)
+            mean_loss = float(parallel.all_sum(rank_loss)) / parallel.world_size
             record: dict[str, Any] = {"epoch": epoch + 1, "train_loss": mean_loss}
             if held_out is not None:
                 record["held_out_loss"] = held_out_loss(model, held_out, config, device)
