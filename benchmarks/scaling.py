@@ -11,13 +11,18 @@ workspace, so every unit is built), once with the local process pool and once wi
 Measured per point: wall time of the process, peak RSS of the largest single process of its tree
 (the driver or one worker, sampled every 0.1 s with psutil; it must stay flat as the corpus grows,
 because units stream their inputs), the units built and the sum of their own seconds (from the
-manifests). Then, per executor, a least-squares fit ``wall = fixed + per_unit x units`` over the
-corpus sweep (with its R^2, i.e. whether growth is linear), Ray's per-unit overhead (its slope minus
-the local one) and fixed overhead (cluster start-up), and the on-paper projection of a
+manifests), and the 1-minute load average before and after. Then, per executor and per sweep
+(corpus size at one robot, robot count at 1x), a least-squares fit ``wall = fixed + per_unit x
+units`` (with its R^2, i.e. whether growth is linear), Ray's per-unit overhead (its slope minus the
+local one) and fixed overhead (cluster start-up), and the on-paper projection of a
 ``--project-frames`` x ``--project-robots`` corpus on N nodes of ``--node-cores`` cores from the
 measured unit seconds per frame of each stage.
 
-    python benchmarks/scaling.py [--base-duration 40] [--jobs 2] [--json FILE]
+    python benchmarks/scaling.py [--base-duration 40] [--jobs 2] [--budget-min 30] [--json FILE]
+
+The JSON is rewritten after every point, and ``--budget-min`` starts no new point once that many
+minutes have passed (the points left out are listed), so a run cut short still reports what it
+measured.
 
 At the default 1x (2 clips of 133 frames; 8x: 16 clips, 2128 frames) a point takes minutes on an
 idle 2-core machine; the stage default corpus is 630 s of all behaviours.
@@ -97,6 +102,7 @@ def run_point(
             "label.fb_steps": fb_steps,
         }
         cmd = [sys.executable, "-c", DRIVER, workspace, executor, str(jobs), json.dumps(overrides)]
+        load_before = os.getloadavg()[0]
         env = {k: v for k, v in os.environ.items() if k != "CROSSBFM_ROBOT_PATH"}  # the embedded robots only
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
         start = time.perf_counter()
@@ -125,6 +131,7 @@ def run_point(
         "unit_s": sum(unit_seconds.values()),
         "stage_unit_s": unit_seconds,
         "peak_rss_mb": peak[0],
+        "load_average_1min": [load_before, os.getloadavg()[0]],
     }
 
 
@@ -174,60 +181,76 @@ def main() -> None:
     parser.add_argument("--project-frames", type=float, default=4e6)
     parser.add_argument("--project-robots", type=int, default=10)
     parser.add_argument("--node-cores", type=int, default=32)
+    parser.add_argument("--budget-min", type=float, help="start no new point after this many minutes")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     if len(set(args.multiples)) < 2:
         parser.error("--multiples needs at least two corpus sizes for the fit")
 
     grid = [(m, (ROBOTS[0],)) for m in args.multiples] + [(1, ROBOTS[:n]) for n in args.robot_counts if n > 1]
-    points = []
+    points: list[dict] = []
+    missing: list[str] = []
+    report: dict = {"args": {k: str(v) for k, v in vars(args).items()}, "points": points, "missing": missing}
+    start = time.perf_counter()
     for multiple, robots in grid:
+        if args.budget_min is not None and time.perf_counter() - start > 60 * args.budget_min:
+            missing.append(f"{multiple}x x {len(robots)} robots")
+            continue
         for executor in ("local", "ray"):  # interleaved, so drifting machine load hits both alike
             point = run_point(executor, multiple, args.base_duration, robots, args.jobs, args.fb_steps)
             points.append(point)
             print(f"  {json.dumps(point)}", file=sys.stderr, flush=True)  # each point as it comes
+            if args.json:
+                args.json.write_text(json.dumps(report, indent=1))
 
     print(
-        "| corpus | robots | frames | units | local wall [s] | ray wall [s] | ray / local | local peak RSS [MB] | ray peak RSS [MB] |"
+        "| corpus | robots | frames | units | local wall [s] | ray wall [s] | ray / local "
+        "| local peak RSS [MB] | ray peak RSS [MB] | load avg (1 min) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for local, ray in zip(points[::2], points[1::2], strict=True):
+        loads = local["load_average_1min"] + ray["load_average_1min"]
         print(
             f"| {local['multiple']}x | {local['robots']} | {local['frames']} | {local['units']} | "
             f"{local['wall_s']:.1f} | {ray['wall_s']:.1f} | {ray['wall_s'] / local['wall_s']:.2f} | "
-            f"{local['peak_rss_mb']:.0f} | {ray['peak_rss_mb']:.0f} |"
+            f"{local['peak_rss_mb']:.0f} | {ray['peak_rss_mb']:.0f} | {min(loads):.1f}-{max(loads):.1f} |"
         )
-    sweep = [p for p in points if p["robots"] == 1]
-    fits = {e: fit([p for p in sweep if p["executor"] == e]) for e in ("local", "ray")}
-    overhead = {
-        "per_unit_s": fits["ray"]["per_unit_s"] - fits["local"]["per_unit_s"],
-        "fixed_s": fits["ray"]["fixed_s"] - fits["local"]["fixed_s"],
+    if missing:
+        print(f"\npoints not run (--budget-min {args.budget_min}): {', '.join(missing)}")
+    sweeps = {
+        "corpus": [p for p in points if p["robots"] == 1],
+        "robots": [p for p in points if p["multiple"] == 1],
     }
+    report["fits"], report["ray_overhead"] = {}, {}
     print()
-    for executor, f in fits.items():
-        print(f"{executor}: wall = {f['fixed_s']:.1f} s + {f['per_unit_s']:.3f} s x units (R^2 {f['r2']:.3f})")
-    print(f"ray overhead: {overhead['per_unit_s']:+.3f} s per unit, {overhead['fixed_s']:+.1f} s fixed")
-    projection = project(
-        points, args.project_frames, args.project_robots, args.node_cores, max(overhead["per_unit_s"], 0.0)
-    )
+    for sweep, members in sweeps.items():
+        if len({p["units"] for p in members}) < 2:
+            print(f"{sweep} sweep: fewer than two sizes measured, no fit")
+            continue
+        fits = {e: fit([p for p in members if p["executor"] == e]) for e in ("local", "ray")}
+        overhead = {
+            "per_unit_s": fits["ray"]["per_unit_s"] - fits["local"]["per_unit_s"],
+            "fixed_s": fits["ray"]["fixed_s"] - fits["local"]["fixed_s"],
+        }
+        report["fits"][sweep], report["ray_overhead"][sweep] = fits, overhead
+        for executor, f in fits.items():
+            print(
+                f"{sweep} sweep, {executor}: wall = {f['fixed_s']:.1f} s + {f['per_unit_s']:.3f} s x units "
+                f"(R^2 {f['r2']:.3f})"
+            )
+        print(
+            f"{sweep} sweep, ray overhead: {overhead['per_unit_s']:+.3f} s per unit, {overhead['fixed_s']:+.1f} s fixed"
+        )
+    per_unit_overhead = max([o["per_unit_s"] for o in report["ray_overhead"].values()] + [0.0])
+    projection = project(points, args.project_frames, args.project_robots, args.node_cores, per_unit_overhead)
+    report["projection"] = projection
     print(
         f"projection {args.project_frames:.0f} frames x {args.project_robots} robots: {projection['core_hours']:.1f} core-hours, "
         f"{projection['units']:.0f} units; wall on N nodes of {args.node_cores} cores: "
         + ", ".join(f"{n}: {h:.2f} h" for n, h in projection["wall_h_on_nodes"].items())
     )
     if args.json:
-        args.json.write_text(
-            json.dumps(
-                {
-                    "points": points,
-                    "fits": fits,
-                    "ray_overhead": overhead,
-                    "projection": projection,
-                    "args": {k: str(v) for k, v in vars(args).items()},
-                },
-                indent=1,
-            )
-        )
+        args.json.write_text(json.dumps(report, indent=1))
 
 
 if __name__ == "__main__":

@@ -7,6 +7,8 @@ key biases, where AdamW turns rounding noise into full-size steps)."""
 from __future__ import annotations
 
 import json
+import os
+from pathlib import Path
 
 import pytest
 from flow_stages import STAGES as FLOW_STAGES
@@ -15,7 +17,9 @@ from flow_stages import SyntheticAlign, SyntheticIngest, SyntheticLabel
 import crossbfm.pipeline as pipeline
 from crossbfm.errors import ConfigError
 from crossbfm.pipeline.cli_options import processes_overrides
+from crossbfm.pipeline.executor import UnitTask, execute_unit
 from crossbfm.pipeline.registry import StageGraph
+from crossbfm.pipeline.stage import Params, StageContext, UnitSpec
 from crossbfm.pipeline.store import Store
 from crossbfm.stages.encoder import EncoderStage
 
@@ -93,3 +97,16 @@ def test_a_run_started_by_torchrun_is_refused(tmp_path, monkeypatch):
 
 def test_nproc_sets_the_processes_of_each_training_stage():
     assert processes_overrides(None, 4) == {"encoder.processes": 4, "flow.processes": 4}
+
+
+def test_a_failing_rank_fails_the_unit_with_its_message_and_publishes_nothing(tmp_path, monkeypatch):
+    tests = Path(__file__).parent  # the ranks import the toy stage from here
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(tests), os.environ.get("PYTHONPATH")])))
+    context = StageContext(params=Params(), inputs={}, workspace=tmp_path)
+    task = UnitTask("toy_stages.data_parallel:FailingRankStage", context, UnitSpec("one"), "k" * 64, tmp_path)
+    outcome = execute_unit(task)
+    assert outcome.record is None and not outcome.unexpected
+    assert outcome.error == "RankFailed: rank 1 of 2: unit 'one': rank 1 cannot read its share"
+    store = Store(tmp_path)
+    assert not store.unit_dir("ranks", task.key).exists()
+    assert not list(store.tmp.glob("*"))
