@@ -194,7 +194,7 @@ def main() -> None:
     start = time.perf_counter()
     for multiple, robots in grid:
         if args.budget_min is not None and time.perf_counter() - start > 60 * args.budget_min:
-            missing.append(f"{multiple}x x {len(robots)} robots")
+            missing.append(f"{multiple}x corpus with {len(robots)} robot(s)")
             continue
         for executor in ("local", "ray"):  # interleaved, so drifting machine load hits both alike
             point = run_point(executor, multiple, args.base_duration, robots, args.jobs, args.fb_steps)

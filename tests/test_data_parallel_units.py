@@ -89,6 +89,17 @@ def test_two_processes_publish_once_what_one_process_trains_with_the_doubled_bat
         assert trained[score] == pytest.approx(reference[score], rel=1e-5), score
 
 
+@pytest.mark.slow  # two more 2-process trainings (about a minute on the loaded 2-core machine)
+def test_a_fixed_world_size_gives_byte_identical_units(tmp_path):
+    pair = {"encoder.processes": 2, "encoder.batch_windows": 4}
+    first, second = (_build(ENCODER, tmp_path / name, **pair)[1] for name in ("first", "second"))
+    assert first.name == second.name  # the same key
+    assert (
+        json.loads((first / "unit.json").read_text())["outputs"]
+        == json.loads((second / "unit.json").read_text())["outputs"]
+    )
+
+
 def test_a_run_started_by_torchrun_is_refused(tmp_path, monkeypatch):
     monkeypatch.setenv("WORLD_SIZE", "2")
     with pytest.raises(ConfigError, match="started by torchrun.*--nproc N"):

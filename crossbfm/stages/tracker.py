@@ -58,7 +58,7 @@ class TrackerStage(Stage):
     unit_scoped_params = ("robots", "conditioning", "seeds")
 
     def resources(self, params: TrackerParams) -> UnitResources:
-        return UnitResources(cpus=params.threads, gpus=0 if params.device == "cpu" else 1)
+        return UnitResources.training(params.threads, 1, params.device)
 
     def validate(self, ctx: StageContext) -> None:
         from crossbfm.tracker.task import CONDITIONINGS
