@@ -25,7 +25,7 @@ from crossbfm.stages.encoder import EncoderStage
 
 ENCODER = {
     "graph": StageGraph((SyntheticIngest, SyntheticAlign, SyntheticLabel, EncoderStage)),
-    "scores": ("train_loss", "alignment_mean"),
+    "scores": ("train_loss", "alignment_mean", "optimizer_steps"),
     "batch": "encoder.batch_windows",
     "tiny": {
         "encoder.hidden": 32,
@@ -41,7 +41,7 @@ ENCODER = {
 }
 FLOW = {
     "graph": StageGraph(FLOW_STAGES),
-    "scores": ("train_loss", "held_out_loss"),
+    "scores": ("train_loss", "held_out_loss", "train_chunks_seen"),
     "batch": "flow.batch_chunks",
     "tiny": {
         "flow.width": 32,

@@ -79,6 +79,8 @@ class FlowTrainResult:
     history: list[dict[str, Any]]
     """One record per epoch: ``epoch``, ``train_loss`` and (with held-out clips) ``held_out_loss``."""
     resumed_from_epoch: int
+    batch_chunks: int
+    """Chunks per optimisation step over all processes (``batch_chunks`` x world size)."""
 
 
 def seeded_generator(*entropy: int) -> torch.Generator:
@@ -214,4 +216,4 @@ def _train_flow(
             advance(record["train_loss"])
             if on_epoch_end is not None:
                 on_epoch_end(record)
-    return FlowTrainResult(model.eval(), history, first_epoch)
+    return FlowTrainResult(model.eval(), history, first_epoch, global_batch)
