@@ -27,13 +27,12 @@ measured.
 At the default 1x (2 clips of 133 frames; 8x: 16 clips, 2128 frames) a point takes minutes on an
 idle 2-core machine; the stage default corpus is 630 s of all behaviours.
 
-Measured (issue 16) on the shared 2-core machine, ``--base-duration 20 --fb-steps 10 --multiples 1 4
---robot-counts 2 4 --budget-min 24`` (8 runs, 18 min, load average 12.5 falling to 4.6): Ray 0.56-0.72x
-the local pool's wall time (warm workers across stages); wall time is fixed cost at these sizes (4x the
-frames: local 206 -> 191 s, Ray 124 -> 137 s), so with the falling load the fits and Ray's per-unit
-overhead (+1.2 / +2.2 s per unit, corpus / robot sweep) stay unresolved; per-process peak RSS flat in
-corpus size for the local pool (1029 -> 1036 MB), rising for Ray's long-lived workers (README, Beyond
-one machine).
+Measured (issue 16) on the shared 2-core machine, ``--base-duration 20 --fb-steps 10``: with
+``--multiples 1 4 8 --robot-counts 1`` (load average 3.7-7.1) local 74.7 s + 1.05 s/unit (R^2 0.95),
+Ray 46.3 s + 1.06 s/unit (R^2 0.99): linear, Ray's per-unit overhead +0.014 s, Ray 0.66-0.80x the local
+wall time; local per-process peak RSS flat (1031 -> 1038 MB over 8x). The 2- and 4-robot points
+(``--multiples 1 4 --robot-counts 2 4``, load falling 12.5 -> 4.6) left the robot-count fit unresolved
+(README, Beyond one machine).
 """
 
 from __future__ import annotations
