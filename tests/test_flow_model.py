@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -43,11 +45,12 @@ def test_projection_keeps_every_step_on_the_sphere():
 def test_all_conditions_dropped_at_guidance_one_is_the_unconditional_model():
     model, _ = model_and_condition()
     sampled = sample_chunk(model, noise(), FlowCondition(), steps=5, guidance=1.0)
-    z = noise()
+    z = project_latents(noise(), 16.0)
     with torch.no_grad():
         for k in range(5):
             null = FlowCondition(mode=torch.full((3,), CONFIG.null_mode))
-            z = project_latents(z + model(z, torch.full((3,), k / 5), null) / 5, 16.0)
+            z_t = z * math.sqrt((1 - k / 5) ** 2 + (k / 5) ** 2)  # read at the interpolant's radius
+            z = project_latents(z_t + model(z_t, torch.full((3,), k / 5), null) / 5, 16.0)
     torch.testing.assert_close(sampled, z)
 
 

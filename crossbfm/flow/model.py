@@ -4,7 +4,12 @@ Architecture (CrossBFM paper, appendix "latent generator"): one token per frame 
 ``H = 64`` latents, made of the noised latent ``z_t`` (256) concatenated with a sinusoidal
 embedding of the flow time ``t`` and projected to the model width. A stack of pre-LayerNorm blocks
 (RoPE self-attention over the chunk's frames, cross-attention to a condition memory, GELU
-feed-forward) ends in ``LayerNorm`` and a linear head giving the velocity ``dz/dt`` (256 per frame).
+feed-forward) ends in ``LayerNorm`` and a linear head predicting the clean chunk ``z_1`` (256 per
+frame); the velocity of the straight interpolant follows from it, ``v = (z_1_hat - z_t) / (1 - t)``.
+The head predicts the clean latents rather than the velocity ``z_1 - eps`` because the velocity
+carries the 256-d noise of every frame, which a trunk narrower than the latent cannot pass through
+(a width-32 model regressing the velocity directly stalls at a loss of ~0.9 per dimension, the noise
+it cannot represent); the clean latents lie on a low-dimensional set that any width can model.
 
 Conditions, each optional (a dropped condition is its NULL form, so training dropout and leaving a
 condition out at sampling time are one and the same):
@@ -213,7 +218,11 @@ class FlowBlock(nn.Module):
 
 
 class VelocityField(nn.Module):
-    """``v(z_t, t | conditions)``: ``(B, T, 256)``, ``(B,)`` -> ``(B, T, 256)`` with ``T <= chunk_frames``."""
+    """``v(z_t, t | conditions)``: ``(B, T, 256)``, ``(B,)`` -> ``(B, T, 256)`` with ``T <= chunk_frames``.
+
+    :meth:`denoise` is the network (the clean-chunk prediction); calling the module gives the
+    velocity, defined for ``t < 1`` (the sampler's times are ``k / steps``).
+    """
 
     def __init__(self, config: FlowConfig) -> None:
         super().__init__()
@@ -248,6 +257,11 @@ class VelocityField(nn.Module):
         return self.memory_norm(torch.cat(tokens, dim=1)), torch.cat(valid, dim=1)
 
     def forward(self, z_t: torch.Tensor, t: torch.Tensor, condition: FlowCondition) -> torch.Tensor:
+        """The velocity ``(z_1_hat - z_t) / (1 - t)`` ``(B, T, 256)`` at flow times ``t < 1``."""
+        return (self.denoise(z_t, t, condition) - z_t) / (1.0 - t)[:, None, None]
+
+    def denoise(self, z_t: torch.Tensor, t: torch.Tensor, condition: FlowCondition) -> torch.Tensor:
+        """The clean chunk ``z_1_hat`` ``(B, T, 256)`` predicted from the noised one at flow times ``t``."""
         cfg = self.config
         batch, frames, _ = z_t.shape
         if frames > cfg.chunk_frames:

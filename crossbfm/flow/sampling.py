@@ -4,8 +4,13 @@
 ``steps`` Euler steps (20 by default), with the guided velocity ``v_u + w (v_c - v_u)`` (``v_u``
 the unconditional model: every condition NULL; ``w = 2.5`` by default; ``w = 1`` is the
 conditional model alone), and projects every frame radially onto the sphere of radius 16 after
-every step. Guidance runs as one batched pass (conditional and unconditional stacked on the batch
-axis) or as two passes; both give the same velocities.
+every step. The model is read at the radius the straight interpolant has at time t,
+``|z_t| = 16 sqrt((1 - t)^2 + t^2)`` (noise and latents are near-orthogonal vectors of norm 16):
+training saw ``z_t`` only there (11.3 at t = 0.5), so the state on the sphere is scaled to that
+radius before each step. Since the radial projection undoes any scaling, an Euler step from the
+scaled state lands, once projected, where the straight path's step lands. Guidance runs as one
+batched pass (conditional and unconditional stacked on the batch axis) or as two passes; both give
+the same velocities.
 
 :func:`generate_streams` builds long streams autoregressively: each 64-frame chunk is conditioned
 on the last 16 frames generated before it (the first on a given history, or none).
@@ -13,6 +18,7 @@ on the last 16 frames generated before it (the first on a given history, or none
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -24,6 +30,11 @@ from crossbfm.flow.model import FlowCondition, VelocityField, project_latents
 
 DEFAULT_STEPS = 20
 DEFAULT_GUIDANCE = 2.5
+
+
+def interpolant_radius(t: float, radius: float) -> float:
+    """Norm of ``(1 - t) eps + t z_1`` for orthogonal ``eps`` and ``z_1`` of norm ``radius``."""
+    return radius * math.sqrt((1.0 - t) ** 2 + t**2)
 
 
 def guided_velocity(
@@ -57,11 +68,12 @@ def sample_chunk(
     """Latents ``(B, T, 256)`` from ``noise`` ``(B, T, 256)``; with ``return_path`` every step ``(steps, B, T, 256)``."""
     if steps <= 0:
         raise ConfigError(f"flow sampling steps={steps} must be positive")
-    z, path = noise, []
     radius = model.config.radius
+    z, path = project_latents(noise, radius), []
     for k in range(steps):
         t = torch.full((len(z),), k / steps, device=z.device)
-        z = project_latents(z + guided_velocity(model, z, t, condition, guidance, batched) / steps, radius)
+        z_t = z * (interpolant_radius(k / steps, radius) / radius)
+        z = project_latents(z_t + guided_velocity(model, z_t, t, condition, guidance, batched) / steps, radius)
         path.append(z)
     return torch.stack(path) if return_path else z
 
