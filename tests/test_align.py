@@ -28,9 +28,7 @@ def _walk(num_frames: int = 60, yaw: float = 0.0, offset=(0.0, 0.0)):
     forward_w = quat_rotate(heading, np.array([1.0, 0.0, 0.0]))
     root_pos_w = np.array([*offset, 0.0]) + 1.2 * t[:, None] * forward_w + np.array([0.0, 0.0, 0.8])
     body_offsets_root = np.random.default_rng(0).normal(size=(8, 3)) * 0.3
-    key_w = root_pos_w[:, None, :] + quat_rotate(
-        root_quat_w[:, None, :].repeat(8, 1), body_offsets_root[None].repeat(num_frames, 0)
-    )
+    key_w = root_pos_w[:, None, :] + quat_rotate(root_quat_w[:, None, :].repeat(8, 1), body_offsets_root[None].repeat(num_frames, 0))
     return root_pos_w, root_quat_w, key_w
 
 
@@ -41,29 +39,14 @@ def _frames(root_pos_w, root_quat_w, key_w, scale_m=0.8):
     key_present = np.ones(8)
     key_present[3] = 0.0
     return canonical_frames(
-        root_pos_w=root_pos_w,
-        root_quat_w=root_quat_w,
-        key_body_pos_w=key_w,
-        key_body_present=key_present,
-        slot_pos=slots,
-        slot_present=present,
-        fps=FPS,
-        scale_m=scale_m,
+        root_pos_w=root_pos_w, root_quat_w=root_quat_w, key_body_pos_w=key_w, key_body_present=key_present,
+        slot_pos=slots, slot_present=present, fps=FPS, scale_m=scale_m,
     )
 
 
 def test_layout_covers_163_dims_without_overlap():
-    slices = [
-        layout.KEY_POS,
-        layout.KEY_VEL,
-        layout.KEY_MASK,
-        layout.ROOT_HEIGHT,
-        layout.ROOT_QUAT,
-        layout.ROOT_LIN_VEL,
-        layout.JOINT_POS,
-        layout.JOINT_VEL,
-        layout.JOINT_MASK,
-    ]
+    slices = [layout.KEY_POS, layout.KEY_VEL, layout.KEY_MASK, layout.ROOT_HEIGHT, layout.ROOT_QUAT,
+              layout.ROOT_LIN_VEL, layout.JOINT_POS, layout.JOINT_VEL, layout.JOINT_MASK]
     covered = np.concatenate([np.arange(163)[s] for s in slices])
     assert sorted(covered.tolist()) == list(range(layout.CANONICAL_DIM))
 
@@ -88,9 +71,7 @@ def test_root_velocity_height_and_masks():
     assert np.all(key[:, 3] == 0.0)  # absent body is zero
     assert np.all(frames[:, layout.JOINT_POS][:, 31:] == 0.0) and np.all(frames[:, layout.JOINT_MASK][:, 31:] == 0.0)
     # key-body velocity is the time derivative of the key-body block
-    np.testing.assert_allclose(
-        frames[1:-1, layout.KEY_VEL], (frames[2:, layout.KEY_POS] - frames[:-2, layout.KEY_POS]) * FPS / 2, atol=1e-4
-    )
+    np.testing.assert_allclose(frames[1:-1, layout.KEY_VEL], (frames[2:, layout.KEY_POS] - frames[:-2, layout.KEY_POS]) * FPS / 2, atol=1e-4)
 
 
 def test_slot_angles_apply_sign_and_offset():
@@ -137,7 +118,5 @@ def test_timeline_mismatch_is_refused_naming_clip_robot_and_frame(tmp_path):
         _check_timeline(human, human[:9], "walk1_subject1", "t1", tmp_path / "motion.mcap")
     shifted = human.copy()
     shifted[4:] += 1
-    with pytest.raises(
-        InputError, match=r"frame 4 is at 133333333 ns but the human frame is at 133333332 ns \(6 frames differ\)"
-    ):
+    with pytest.raises(InputError, match=r"frame 4 is at 133333333 ns but the human frame is at 133333332 ns \(6 frames differ\)"):
         _check_timeline(human, shifted, "walk1_subject1", "t1", tmp_path / "motion.mcap")

@@ -27,12 +27,8 @@ def pipeline_cmd(workspace: Path, *args: str) -> list[str]:
     return [sys.executable, "-m", "crossbfm.pipeline.cli", *args, "--graph", GRAPH, "-w", str(workspace)]
 
 
-def run_cli(
-    workspace: Path, *args: str, pythonpath: Path = TESTS_DIR, check: bool = True
-) -> subprocess.CompletedProcess:
-    result = subprocess.run(
-        pipeline_cmd(workspace, *args), env=_env(pythonpath), capture_output=True, text=True, timeout=120
-    )
+def run_cli(workspace: Path, *args: str, pythonpath: Path = TESTS_DIR, check: bool = True) -> subprocess.CompletedProcess:
+    result = subprocess.run(pipeline_cmd(workspace, *args), env=_env(pythonpath), capture_output=True, text=True, timeout=120)
     if check and result.returncode != 0:
         raise AssertionError(f"exit {result.returncode}\nstdout:\n{result.stdout}\nstderr:\n{result.stderr}")
     return result
@@ -127,9 +123,7 @@ def _published_units(workspace: Path, stage: str) -> list[Path]:
 def test_kill_9_mid_stage_then_resume_matches_uninterrupted_run(tmp_path):
     sets = ["--set", "source.n_items=8", "--set", "source.sleep_s=0.4", "-j", "1"]
     killed = tmp_path / "killed"
-    proc = subprocess.Popen(
-        pipeline_cmd(killed, "run", *sets), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
+    proc = subprocess.Popen(pipeline_cmd(killed, "run", *sets), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     _wait_for(lambda: len(_published_units(killed, "source")) >= 3)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -180,9 +174,7 @@ def test_corrupted_output_is_named_by_verify_and_rebuilt_by_run(tmp_path):
 
 def test_second_concurrent_run_gets_the_lock_message(tmp_path):
     slow = ["--set", "source.n_items=6", "--set", "source.sleep_s=0.5", "-j", "1"]
-    first = subprocess.Popen(
-        pipeline_cmd(tmp_path, "run", *slow), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
+    first = subprocess.Popen(pipeline_cmd(tmp_path, "run", *slow), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         _wait_for(lambda: len(_published_units(tmp_path, "source")) >= 1)
         second = run_cli(tmp_path, "run", *slow, check=False)
@@ -282,7 +274,5 @@ def test_code_fingerprints_do_not_depend_on_the_process_hash_seed():
     outputs = set()
     for seed in map(str, range(8)):  # the traversal once depended on set order: seed 6 showed it
         env = _env() | {"PYTHONHASHSEED": seed}
-        outputs.add(
-            subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
-        )
+        outputs.add(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout)
     assert len(outputs) == 1

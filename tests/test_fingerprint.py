@@ -94,8 +94,7 @@ def test_planning_a_run_imports_no_numerical_library(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "package",
-    ["crossbfm.bfm", "crossbfm.encoder", "crossbfm.flow", "crossbfm.release", "crossbfm.retarget", "crossbfm.robots"],
+    "package", ["crossbfm.bfm", "crossbfm.encoder", "crossbfm.flow", "crossbfm.release", "crossbfm.retarget", "crossbfm.robots"]
 )
 def test_lazy_package_namespaces_export_what_they_list(package):
     module = __import__(package, fromlist=["__all__"])

@@ -29,11 +29,7 @@ def _model(geom: str):
 def _frames(model, poses: list[tuple[np.ndarray, np.ndarray]]):
     """geom_xpos, geom_xmat, body xpos for foot poses (position, quat wxyz)."""
     data = mujoco.MjData(model)
-    out = [
-        np.empty((len(poses), model.ngeom, 3)),
-        np.empty((len(poses), model.ngeom, 9)),
-        np.empty((len(poses), model.nbody, 3)),
-    ]
+    out = [np.empty((len(poses), model.ngeom, 3)), np.empty((len(poses), model.ngeom, 9)), np.empty((len(poses), model.nbody, 3))]
     for t, (pos, quat) in enumerate(poses):
         data.qpos[:3], data.qpos[3:7] = pos, quat
         mujoco.mj_kinematics(model, data)
@@ -43,9 +39,7 @@ def _frames(model, poses: list[tuple[np.ndarray, np.ndarray]]):
 
 def _slip(model, poses):
     geom_xpos, geom_xmat, body_xpos = _frames(model, poses)
-    return robot_foot_slip_m_s(
-        CollisionGeometry(model), geom_xpos, geom_xmat, body_xpos, [1], np.zeros(len(poses)), DT_S
-    )
+    return robot_foot_slip_m_s(CollisionGeometry(model), geom_xpos, geom_xmat, body_xpos, [1], np.zeros(len(poses)), DT_S)
 
 
 def _about_y(angle_rad: float) -> np.ndarray:
@@ -61,14 +55,11 @@ def test_a_sliding_box_slips_at_its_speed():
     assert slip["foot_slip_body_origin_m_s"] == pytest.approx(speed)
 
 
-@pytest.mark.parametrize(
-    "geom",
-    [
-        '<geom type="sphere" size="0.05"/>',
-        '<geom type="ellipsoid" size="0.05 0.05 0.05"/>',
-        '<geom type="capsule" size="0.05 0.03" euler="90 0 0"/>',
-    ],
-)
+@pytest.mark.parametrize("geom", [
+    '<geom type="sphere" size="0.05"/>',
+    '<geom type="ellipsoid" size="0.05 0.05 0.05"/>',
+    '<geom type="capsule" size="0.05 0.03" euler="90 0 0"/>',
+])
 def test_rolling_without_sliding_is_no_contact_point_slip(geom):
     """A ball (or a capsule lying across the direction of travel) rolling on the floor: the
     material point under it is at rest, while its centre moves at radius x spin."""
@@ -108,9 +99,7 @@ def test_a_lifted_foot_is_not_counted_and_the_same_point_is_followed():
     np.testing.assert_allclose(later[:, 0] - now[:-1, 0], 0.1)  # a rigid translation moves every point alike
     slip = _slip(model, poses)
     assert slip["foot_slip_contact_point_m_s"] == pytest.approx(0.1 / DT_S)  # frames 0-4 only, then too high
-    lifted = robot_foot_slip_m_s(
-        CollisionGeometry(model), geom_xpos, geom_xmat, body_xpos, [1], np.full(10, 0.05), DT_S
-    )
+    lifted = robot_foot_slip_m_s(CollisionGeometry(model), geom_xpos, geom_xmat, body_xpos, [1], np.full(10, 0.05), DT_S)
     assert lifted["foot_slip_contact_point_m_s"] == 0.0 and lifted["foot_slip_body_origin_m_s"] == 0.0
 
 

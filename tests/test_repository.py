@@ -48,7 +48,7 @@ def test_the_test_command_needs_no_activated_environment():
     readme = readme_test_command()
     env = env_folder(readme, "README.md")
     words = shlex.split(readme)
-    runner = words[words.index("&&") + 1 :]
+    runner = words[words.index("&&") + 1:]
     assert runner[:3] == [f"{env}/bin/python", "-m", "pytest"], f"pytest is not run by {env}/bin/python: {readme}"
     assert "activate" not in readme
 
@@ -60,6 +60,5 @@ def test_ci_starts_from_a_fresh_environment_and_activates_nothing():
     assert not [line for line in lines if "activate" in line], ".ci/run activates an environment"
     assert any(line.startswith("export CROSSBFM_SHARED=") for line in lines), ".ci/run does not set CROSSBFM_SHARED"
     assert f"rm -rf {env}" in lines, f".ci/run does not remove {env} first"
-    assert lines.index(f"rm -rf {env}") < lines.index(command) == len(lines) - 1, (
+    assert lines.index(f"rm -rf {env}") < lines.index(command) == len(lines) - 1, \
         f".ci/run must remove {env}, then end with the test command (its exit status is the script's)"
-    )

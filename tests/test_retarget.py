@@ -72,9 +72,7 @@ def test_g1_walk_quality(walk_g1, walk):
     assert abs(robot_travel - human_travel) < 0.1
     # qvel is the finite difference of qpos
     dt = 1.0 / walk.fps
-    np.testing.assert_allclose(
-        motion.qvel[1:-1, 6:], (motion.qpos[2:, 7:] - motion.qpos[:-2, 7:]) / (2 * dt), atol=1e-9
-    )
+    np.testing.assert_allclose(motion.qvel[1:-1, 6:], (motion.qpos[2:, 7:] - motion.qpos[:-2, 7:]) / (2 * dt), atol=1e-9)
 
 
 def test_placo_solves_the_same_task(walk, g1, walk_g1):
@@ -99,10 +97,8 @@ def test_joint_mae_against_the_reference_retargeter(lafan_dir, shared, g1):
     )
     without_hands = retarget_clip(human, compile_robot(dataclasses.replace(g1.config, ik_pairs=pairs)))
     wrists = [i for i, name in enumerate(g1.joint_names) if "wrist" in name]
-
     def wrist_mae(motion):
         return joint_mae_rad(motion.joint_pos_rad[:, wrists], reference[:, 7:][:, wrists])
-
     assert wrist_mae(result.motion) < wrist_mae(without_hands.motion) - 0.08
     assert mae < joint_mae_rad(without_hands.motion.joint_pos_rad, reference[:, 7:])
 
@@ -124,20 +120,14 @@ def test_per_bone_scales_give_the_robot_its_limb_segments(walk, g1):
     names = walk.skeleton.joint_names
 
     def segment_m(points, a, b):
-        return np.mean(
-            [
-                np.median(
-                    np.linalg.norm(points[:, names.index(f"{s}{b}")] - points[:, names.index(f"{s}{a}")], axis=-1)
-                )
-                for s in ("Left", "Right")
-            ]
-        )
+        return np.mean([
+            np.median(np.linalg.norm(points[:, names.index(f"{s}{b}")] - points[:, names.index(f"{s}{a}")], axis=-1))
+            for s in ("Left", "Right")
+        ])
 
     misses = []
     for a, b in (("Arm", "ForeArm"), ("ForeArm", "Hand"), ("UpLeg", "Leg"), ("Leg", "Foot")):
-        robot_m = np.mean(
-            [np.linalg.norm(robot_points[f"{s}{b}"] - robot_points[f"{s}{a}"]) for s in ("Left", "Right")]
-        )
+        robot_m = np.mean([np.linalg.norm(robot_points[f"{s}{b}"] - robot_points[f"{s}{a}"]) for s in ("Left", "Right")])
         assert segment_m(scaled_joint_positions_w(walk, per_bone), a, b) == pytest.approx(robot_m, abs=0.002)
         misses.append(abs(segment_m(scaled_joint_positions_w(walk, per_limb), a, b) - robot_m))
     assert max(misses) > 0.01  # G1's upper arm / forearm ratio is not a human's
@@ -215,14 +205,9 @@ def test_scale_comes_from_limb_lengths(walk, g1):
     names = walk.skeleton.joint_names
 
     def width(points, left, right):
-        return np.median(
-            np.linalg.norm(points[..., names.index(left), :] - points[..., names.index(right), :], axis=-1)
-        )
+        return np.median(np.linalg.norm(points[..., names.index(left), :] - points[..., names.index(right), :], axis=-1))
 
-    robot_width = {
-        k: np.linalg.norm(robot_points[k[0]] - robot_points[k[1]])
-        for k in (("LeftUpLeg", "RightUpLeg"), ("LeftArm", "RightArm"))
-    }
+    robot_width = {k: np.linalg.norm(robot_points[k[0]] - robot_points[k[1]]) for k in (("LeftUpLeg", "RightUpLeg"), ("LeftArm", "RightArm"))}
     assert scales.hip_width > scales.torso  # G1's hips are wide for its torso
     assert width(scaled, "LeftUpLeg", "RightUpLeg") == pytest.approx(robot_width["LeftUpLeg", "RightUpLeg"], abs=0.01)
     assert width(scaled, "LeftArm", "RightArm") >= robot_width["LeftArm", "RightArm"] - 0.01
@@ -262,9 +247,7 @@ def test_ik_failure_names_clip_and_frame(walk, g1, monkeypatch):
         return solve(self, pos_w, rot_w)
 
     monkeypatch.setattr(MinkBackend, "solve", failing_solve)
-    with pytest.raises(
-        InputError, match=r"clip 'walk4_subject1' robot 'g1': IK failed at frame 25: IK QP has no solution"
-    ):
+    with pytest.raises(InputError, match=r"clip 'walk4_subject1' robot 'g1': IK failed at frame 25: IK QP has no solution"):
         retarget_clip(walk.slice_frames(0, 40), g1)
 
 
@@ -284,7 +267,6 @@ def test_motion_mcap_round_trip_is_deterministic(walk, g1, walk_g1, tmp_path):
 
 def test_stage_runs_every_clip_on_every_robot(tmp_path, shared, monkeypatch):
     import crossbfm.pipeline as pipeline
-
     monkeypatch.setenv(ROBOT_PATH_ENV, str(shared / "menagerie"))
     overrides = {"ingest.duration_s": 6.0, "ingest.clips_per_behaviour": 1, "retarget.robots": ["g1", "n1"]}
     report = pipeline.run(until="retarget", workspace=tmp_path, overrides=overrides, jobs=1)
@@ -311,9 +293,9 @@ def test_stage_runs_every_clip_on_every_robot(tmp_path, shared, monkeypatch):
     assert "fourier_n1/n1.xml not found" in report.stages["retarget"]["metrics"]["robots_left_out"]["n1"]
 
 
-NOT_COMPARABLE = {
-    ("berkeley_humanoid", s) for s in ("left_hip_roll", "right_hip_roll", "left_hip_yaw", "right_hip_yaw")
-} | {("op3", f"{side}_{joint}") for side in ("left", "right") for joint in ("elbow", "shoulder_pitch", "shoulder_roll")}
+NOT_COMPARABLE = {("berkeley_humanoid", s) for s in ("left_hip_roll", "right_hip_roll", "left_hip_yaw", "right_hip_yaw")} | {
+    ("op3", f"{side}_{joint}") for side in ("left", "right") for joint in ("elbow", "shoulder_pitch", "shoulder_roll")
+}
 """Berkeley's hip axes are canted 45 degrees between roll and yaw, and OP3's elbow turns about
 the forward axis (a T-pose design): these joints have no single-slot G1 counterpart. OP3's
 shoulder has no yaw joint: with the arm along the pitch axis (sideways) it is at a gimbal point,
@@ -362,9 +344,7 @@ def test_robot_given_by_path_works_in_align_and_the_viewer(tmp_path):
     config.parent.mkdir()
     config.write_text((CONFIG_DIR / "g1.toml").read_text().replace('name = "g1"', 'name = "my_g1"'))
     overrides = {
-        "ingest.duration_s": 6.0,
-        "ingest.clips_per_behaviour": 1,
-        "ingest.clips": ("walk*",),
+        "ingest.duration_s": 6.0, "ingest.clips_per_behaviour": 1, "ingest.clips": ("walk*",),
         "retarget.robots": [str(config)],
     }
     report = pipeline.run(until="align", workspace=tmp_path / "ws", overrides=overrides, jobs=1)

@@ -21,10 +21,7 @@ def _broken_g1(tmp_path: Path) -> Path:
     """G1 with the left elbow offset by pi/2 and the right shoulder roll's sign flipped."""
     text = (CONFIG_DIR / "g1.toml").read_text().replace('name = "g1"', 'name = "g1_broken"')
     text = text.replace('left_elbow_joint = ["left_elbow", 1]', 'left_elbow_joint = ["left_elbow", 1, 1.5708]')
-    text = text.replace(
-        'right_shoulder_roll_joint = ["right_shoulder_roll", 1]',
-        'right_shoulder_roll_joint = ["right_shoulder_roll", -1]',
-    )
+    text = text.replace('right_shoulder_roll_joint = ["right_shoulder_roll", 1]', 'right_shoulder_roll_joint = ["right_shoulder_roll", -1]')
     path = tmp_path / "g1_broken.toml"
     path.write_text(text)
     return path
@@ -50,9 +47,7 @@ def test_broken_elbow_offset_and_flipped_sign_are_caught_with_their_fixes(tmp_pa
     assert failures["left_elbow"].error_rad == pytest.approx(math.pi / 2, abs=0.05)
     assert "neutral" in failures["left_elbow"].note  # the constant offset shows in the neutral pose
     assert failures["right_shoulder_roll"].fix == 'right_shoulder_roll_joint = ["right_shoulder_roll", 1]'
-    assert failures["right_shoulder_roll"].error_rad == pytest.approx(
-        1.2, abs=0.05
-    )  # turned the other way: 2 x 0.6 rad
+    assert failures["right_shoulder_roll"].error_rad == pytest.approx(1.2, abs=0.05)  # turned the other way: 2 x 0.6 rad
     others = [s for s in result.slots if s.slot not in failures]
     assert all(s.status != "fail" for s in others)  # the shoulder/wrist slots of the broken arm are not blamed
     assert any("waist_yaw_link" in w for w in result.warnings)  # bodies without collision geoms are named

@@ -347,7 +347,10 @@ def test_stage_writes_the_table_csv_and_plot(workspace):
     markdown = entry.file("corruption.md").read_text()
     clean_row = next(line for line in markdown.splitlines() if line.startswith("| clean | 0 | "))
     assert abs(float(clean_row.split("|")[3]) - float(rows["clean"]["alignment"])) <= 1e-4  # the CSV's figure
-    assert "| bias__x8 | 8 x 0.027 rad rms |" in markdown and "Tracking: no tracker" in markdown
+    assert (
+        "| bias__x8 | 8 x 0.027 rad rms |" in markdown
+        and "Tracking: no tracker" in markdown
+    )
     png = entry.file("corruption.png").read_bytes()
     assert png.startswith(b"\x89PNG") and len(png) > 10_000
     # rendering is deterministic: the same rows give the same bytes

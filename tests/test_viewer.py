@@ -48,22 +48,11 @@ def test_recording_holds_every_embodiment_panel_and_frame(recording):
     assert set(view.robots) == set(ROBOTS) and view.num_frames == 120
     expected = ["/world/human/joints", "/world/human/bones"]
     for robot in ROBOTS:
-        expected += [
-            f"/world/{robot}",
-            f"/quality/lowest_point_m/{robot}",
-            f"/quality/joint_limit_overshoot_rad/{robot}",
-            f"/latent_cosine/{robot}",
-            f"/slots/left_knee/{robot}",
-        ]
+        expected += [f"/world/{robot}", f"/quality/lowest_point_m/{robot}", f"/quality/joint_limit_overshoot_rad/{robot}",
+                     f"/latent_cosine/{robot}", f"/slots/left_knee/{robot}"]
     assert not [e for e in expected if not any(p == e or p.startswith(e + "/") for p in chunks)]
     assert "/slots/head_yaw/g1" not in chunks  # G1 has no head slots: absent slots are not plotted
-    for entity in (
-        "/world/human/joints",
-        "/world/g1/pelvis",
-        "/world/t1/Trunk",
-        "/latent_cosine/t1",
-        "/slots/left_knee/g1",
-    ):
+    for entity in ("/world/human/joints", "/world/g1/pelvis", "/world/t1/Trunk", "/latent_cosine/t1", "/slots/left_knee/g1"):
         frames = _column(chunks[entity], "frame")
         np.testing.assert_array_equal(np.sort(frames.astype(np.int64)), np.arange(view.num_frames), err_msg=entity)
     import rerun.chunk
@@ -130,9 +119,7 @@ def test_latent_cosine_panel_is_the_encoder_against_the_labels(recording, store)
     view, _, _ = recording
     encoder, label, align = store.entry("encoder"), store.entry("label"), store.entry("align")
     model = load_encoder(encoder.unit_dir("unified") / "encoder.safetensors")
-    z_hat = encode_sequence(
-        model, read_canonical(align.unit_dir("walk1_subject1__t1") / "canonical.mcap"), context_frames=64
-    )
+    z_hat = encode_sequence(model, read_canonical(align.unit_dir("walk1_subject1__t1") / "canonical.mcap"), context_frames=64)
     z_star = read_latent_labels(label.unit_dir("walk1_subject1") / "labels.mcap")
     cosine = np.sum(z_hat * z_star, axis=1) / (np.linalg.norm(z_hat, axis=1) * np.linalg.norm(z_star, axis=1))
     np.testing.assert_allclose(view.robots["t1"].latent_cosine, cosine, atol=1e-5)
@@ -145,10 +132,7 @@ def test_cli_saves_the_chosen_robots_only(store, tmp_path):
 
     out = tmp_path / "run.rrd"
     sets = [arg for key, value in OVERRIDES.items() for arg in ("--set", f"{key}={_toml(value)}")]
-    result = CliRunner().invoke(
-        app,
-        ["view", "--clip", "run2_subject2", "--robots", "t1,", "--save", str(out), "-w", str(store.workspace), *sets],
-    )
+    result = CliRunner().invoke(app, ["view", "--clip", "run2_subject2", "--robots", "t1,", "--save", str(out), "-w", str(store.workspace), *sets])
     assert result.exit_code == 0, result.output
     chunks = _read_rrd(out)
     assert any(e.startswith("/world/t1/") for e in chunks) and not any(e.startswith("/world/g1") for e in chunks)
