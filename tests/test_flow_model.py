@@ -157,3 +157,21 @@ def test_guidance_with_conditions_given_without_masks():
             rtol=1e-5,
         )
         torch.testing.assert_close(model(z, t, bare.unconditional(CONFIG.null_mode)), model(z, t, FlowCondition()))
+
+
+def test_flow_file_round_trip_and_a_foreign_file_is_refused(tmp_path):
+    from crossbfm.encoder.checkpoint import save_encoder
+    from crossbfm.encoder.model import CrossEmbodimentEncoder, EncoderConfig
+    from crossbfm.errors import InputError
+    from crossbfm.flow.checkpoint import load_flow, save_flow
+
+    model, condition = model_and_condition()
+    save_flow(model, tmp_path / "flow.safetensors")
+    loaded = load_flow(tmp_path / "flow.safetensors")
+    assert loaded.config == CONFIG and not loaded.training
+    z, t = noise(), torch.full((3,), 0.5)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(z, t, condition), model(z, t, condition), rtol=0, atol=0)
+    save_encoder(CrossEmbodimentEncoder(EncoderConfig(hidden=16, layers=1, heads=2)), tmp_path / "encoder.safetensors")
+    with pytest.raises(InputError, match="encoder.safetensors: not a VelocityField file"):
+        load_flow(tmp_path / "encoder.safetensors")

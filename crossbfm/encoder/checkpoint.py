@@ -1,6 +1,7 @@
 """Encoder files in safetensors: the trained weights, and the resumable training state.
 
-* ``encoder.safetensors``: model weights, the :class:`EncoderConfig` as JSON metadata.
+* ``encoder.safetensors``: model weights, the :class:`EncoderConfig` as JSON metadata
+  (:func:`save_configured` / :func:`load_configured`, which the flow model's file uses too).
 * training checkpoint: weights (``model.*``), AdamW moments and step counts (``optim.<i>.*``),
   metadata with the finished epoch, the curve so far and both configurations (a resume with a
   different configuration is refused).
@@ -12,9 +13,9 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, TypeVar
 
 import torch
 from safetensors import SafetensorError
@@ -22,6 +23,8 @@ from safetensors.torch import load_file, safe_open, save_file
 
 from crossbfm.encoder.model import CrossEmbodimentEncoder, EncoderConfig
 from crossbfm.errors import InputError
+
+ModelT = TypeVar("ModelT", bound=torch.nn.Module)
 
 
 def atomic_save_tensors(tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, str], path: Path) -> None:
@@ -46,19 +49,44 @@ def read_tensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
         raise InputError(f"{path}: not a readable safetensors file ({error})") from error
 
 
+class ConfiguredModel(Protocol):
+    """A module built from a frozen configuration that writes itself as JSON (``config.to_json()``)."""
+
+    config: Any
+
+    def state_dict(self) -> dict[str, torch.Tensor]: ...
+
+
+def save_configured(model: ConfiguredModel, path: Path) -> None:
+    """The weights of ``model`` with its configuration as the ``config`` metadata, to ``path``."""
+    atomic_save_tensors(model.state_dict(), {"config": model.config.to_json()}, path)
+
+
+def load_configured(
+    path: Path, model_class: Callable[[Any], ModelT], config_class: Any, device: str | torch.device
+) -> ModelT:
+    """``model_class(config_class.from_json(config))`` with the weights saved by :func:`save_configured`, in eval mode."""
+    tensors, metadata = read_tensors(path)
+    not_this = f"{path}: not a {model_class.__name__} file"
+    if "config" not in metadata:
+        raise InputError(f"{not_this} (no {config_class.__name__} in the metadata)")
+    try:
+        config = config_class.from_json(metadata["config"])
+    except (TypeError, KeyError, ValueError) as error:
+        raise InputError(f"{not_this} (its configuration is no {config_class.__name__}: {error})") from error
+    model = model_class(config)
+    model.load_state_dict(tensors)
+    return model.to(device).eval()
+
+
 def save_encoder(model: CrossEmbodimentEncoder, path: Path) -> None:
     """Write the weights and configuration of ``model`` to ``path``."""
-    atomic_save_tensors(model.state_dict(), {"config": model.config.to_json()}, path)
+    save_configured(model, path)
 
 
 def load_encoder(path: Path, device: str | torch.device = "cpu") -> CrossEmbodimentEncoder:
     """Rebuild the encoder saved by :func:`save_encoder` (in eval mode)."""
-    tensors, metadata = read_tensors(path)
-    if "config" not in metadata:
-        raise InputError(f"{path}: no encoder configuration in the metadata")
-    model = CrossEmbodimentEncoder(EncoderConfig.from_json(metadata["config"]))
-    model.load_state_dict(tensors)
-    return model.to(device).eval()
+    return load_configured(path, CrossEmbodimentEncoder, EncoderConfig, device)
 
 
 def save_training_state(
