@@ -6,23 +6,24 @@
   of the chunks), reported as tokens/s and chunks/s;
 * MFU: the model FLOPs of those steps per second (analytic count: 2 FLOPs per multiply-add of every
   matmul, attention scores and mixing, the memory's key/value projections; backward = 2 x forward)
-  against the machine's own measured fp32 matmul FLOP/s on the same device and threads (the
-  encoder benchmark's measurement);
+  against the machine's own fp32 matmul FLOP/s measured on the same device and threads. On the CPU
+  both are timed in CPU seconds of this process (``time.process_time``), so other jobs on a shared
+  machine slow neither side (the wall clock made the MFU swing past 1 at a load average of 20); on
+  a GPU both are synchronised wall time;
+* the preset's whole training budget (epochs x steps x chunks) in tokens and FLOPs, and its time at
+  the measured rate;
 * sampling latency of one 64-frame chunk (20 Euler steps, guidance 2.5): classifier-free guidance
-  as two forward passes per step against one batched pass of twice the batch, side by side.
+  as two forward passes per step against one batched pass of twice the batch, side by side (CPU
+  seconds on the CPU).
 
-Measured on this project's 2-core CPU machine, 1 thread, under a load average of about 20 (other
-jobs; the figures are noisy, and an MFU above 1 shows the matmul peak was measured at a worse
-moment than the steps): embedded (W=256, 2 layers, 1.84 M parameters, batch 16) 1,032 train
-tokens/s, MFU 0.91, one chunk 1.39 s batched vs 1.69 s in two passes (1.21x); paper (W=512,
-6 layers, 19.45 M parameters, batch 8) 249 tokens/s, MFU 1.50, one chunk 16.6 s batched vs 16.3 s
-in two passes (0.98x). No GPU figure: no GPU was available to this work.
+Figures: see the README's benchmark table (they are measured, with the load average, per run).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -52,21 +53,23 @@ def forward_flops_per_chunk(config: FlowConfig) -> float:
     return 2.0 * (frames * per_frame + per_chunk_memory)
 
 
+def clock_s(device: torch.device) -> float:
+    """CPU seconds of this process on the CPU; synchronised wall seconds on a GPU."""
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+        return time.perf_counter()
+    return time.process_time()
+
+
 def matmul_flops_per_s(device: torch.device, size: int = 2048, repeats: int = 8) -> float:
+    """fp32 FLOP/s of ``size`` x ``size`` matmuls (per CPU second on the CPU)."""
     a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
     for _ in range(2):
         a @ b
-    _sync(device)
-    start = time.perf_counter()
+    start = clock_s(device)
     for _ in range(repeats):
         a @ b
-    _sync(device)
-    return repeats * 2.0 * size**3 / (time.perf_counter() - start)
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
+    return repeats * 2.0 * size**3 / (clock_s(device) - start)
 
 
 def random_corpus(frames: int = 600, clips: int = 4) -> FlowCorpus:
@@ -91,18 +94,16 @@ def training_step_s(config: FlowConfig, batch: int, steps: int, device: torch.de
     batches = [sampler.batch(sampler.draw(np.random.default_rng([0, s]), batch)).to(device) for s in range(steps + 1)]
     times = []
     for s, chunk_batch in enumerate(batches):
-        _sync(device)
-        start = time.perf_counter()
+        start = clock_s(device)
         loss = flow_matching_loss(model, chunk_batch, seeded_generator(0, s), 0.1)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        _sync(device)
-        times.append(time.perf_counter() - start)
+        times.append(clock_s(device) - start)
     return float(np.median(times[1:]))  # the first step warms up
 
 
-def sampling_ms(config: FlowConfig, device: torch.device, batched: bool, repeats: int = 3) -> float:
+def sampling_ms(config: FlowConfig, device: torch.device, batched: bool, repeats: int) -> float:
     """Median milliseconds to sample one 64-frame chunk (20 steps, guidance 2.5, mode + history given)."""
     torch.manual_seed(0)
     model = VelocityField(config).to(device).eval()
@@ -114,11 +115,9 @@ def sampling_ms(config: FlowConfig, device: torch.device, batched: bool, repeats
     noise = torch.randn(1, config.chunk_frames, 256, device=device)
     times = []
     for _ in range(repeats + 1):
-        _sync(device)
-        start = time.perf_counter()
+        start = clock_s(device)
         sample_chunk(model, noise, condition, steps=20, guidance=2.5, batched=batched)
-        _sync(device)
-        times.append(time.perf_counter() - start)
+        times.append(clock_s(device) - start)
     return 1e3 * float(np.median(times[1:]))
 
 
@@ -126,10 +125,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="embedded")
     parser.add_argument("--batch", type=int, default=None, help="chunks per step (default: the preset's)")
-    parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=3, help="timed training steps (after one warm-up step)")
+    parser.add_argument("--sample-repeats", type=int, default=3, help="timed chunks per sampling mode")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 
+    torch.set_num_threads(args.threads)
     device = resolve_device("auto", "flow")
     config, train = flow_configs(FlowParams(preset=args.preset), MODES)
     batch = args.batch or train.batch_chunks
@@ -137,15 +139,25 @@ def main() -> None:
     step_s = training_step_s(config, batch, args.steps, device)
     tokens_per_s = batch * config.chunk_frames / step_s
     achieved = 3.0 * forward_flops_per_chunk(config) * batch / step_s
-    two_pass_ms = sampling_ms(config, device, batched=False)
-    batched_ms = sampling_ms(config, device, batched=True)
+    two_pass_ms = sampling_ms(config, device, batched=False, repeats=args.sample_repeats)
+    batched_ms = sampling_ms(config, device, batched=True, repeats=args.sample_repeats)
     parameters = parameter_count(VelocityField(config))
+    budget_chunks = train.epochs * train.steps_per_epoch * train.batch_chunks
+    budget_flops = 3.0 * forward_flops_per_chunk(config) * budget_chunks
+    clock = "CPU s" if device.type == "cpu" else "s"
+    load = os.getloadavg()[0]
     figures = {
         "device": str(device),
+        "clock": clock,
+        "load_average_1min": load,
         "torch_threads": torch.get_num_threads(),
         "preset": args.preset,
         "parameters": parameters,
         "batch_chunks": batch,
+        "budget_steps": train.epochs * train.steps_per_epoch,
+        "budget_tokens": budget_chunks * config.chunk_frames,
+        "budget_flops": budget_flops,
+        "budget_hours_at_measured_rate": budget_flops / achieved / 3600,
         "train_step_s": step_s,
         "train_tokens_per_s": tokens_per_s,
         "train_chunks_per_s": batch / step_s,
@@ -158,7 +170,8 @@ def main() -> None:
     }
     title = (
         f"flow {args.preset} (W={config.width}, {config.layers} layers, {parameters / 1e6:.2f} M parameters; "
-        f"batch {batch} x {config.chunk_frames} frames) on {device}, {torch.get_num_threads()} threads"
+        f"batch {batch} x {config.chunk_frames} frames) on {device}, {torch.get_num_threads()} threads; "
+        f"times in {clock}, load average {load:.1f}"
     )
     table = Table(title=title)
     for column in ("measure", "value", "peer", "ratio"):
@@ -172,6 +185,12 @@ def main() -> None:
         f"batched {batched_ms:.1f} ms",
         f"two passes {two_pass_ms:.1f} ms",
         f"{two_pass_ms / batched_ms:.2f}x",
+    )
+    table.add_row(
+        f"{args.preset} budget ({train.epochs * train.steps_per_epoch:,} steps x {train.batch_chunks} chunks)",
+        f"{budget_flops / 1e12:,.4g} TFLOP",
+        f"{budget_chunks * config.chunk_frames / 1e6:,.4g} M tokens",
+        f"{budget_flops / achieved / 3600:,.3g} h at this rate",
     )
     Console().print(table)
     if args.json is not None:
