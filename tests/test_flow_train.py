@@ -122,8 +122,8 @@ def test_autoregressive_chunks_join_without_a_jump(tmp_path):
     assert seams.mean() > jumps.mean() + 0.2, (seams.mean(), jumps.mean())
 
 
-def test_loss_is_the_velocity_error_against_z1_minus_noise():
-    """The loss, computed from the clean-chunk prediction, equals the flow-matching loss of the velocity."""
+def test_loss_is_the_clean_chunk_error_over_the_remaining_time():
+    """The velocity error against z_1 - eps equals |z_1_hat - z_1| / max(1 - t, 0.05) on the interpolant."""
     corpus = smooth_corpus()
     torch.manual_seed(0)
     model = VelocityField(TINY).eval()
@@ -133,8 +133,8 @@ def test_loss_is_the_velocity_error_against_z1_minus_noise():
         loss = flow_matching_loss(model, batch, seeded_generator(0, 3), 0.0)
         draws = seeded_generator(0, 3)  # the same draws, in the loss's order: noise, then times
         noise = torch.randn(batch.target.shape, generator=draws)
-        t = torch.sigmoid(torch.randn(8, generator=draws))
-        assert t.max() < 1 - MIN_REMAINING_TIME  # where the floor does not act
-        z_t = (1 - t[:, None, None]) * noise + t[:, None, None] * batch.target
-        velocity_loss = (model(z_t, t, batch.condition) - (batch.target - noise)).square().mean()
-    torch.testing.assert_close(loss, velocity_loss, rtol=1e-4, atol=0)
+        t = torch.sigmoid(torch.randn(8, generator=draws))[:, None, None]
+        z_t = (1 - t) * noise + t * batch.target
+        clean_error = model.denoise(z_t, t.flatten(), batch.condition) - batch.target
+        expected = (clean_error / (1 - t).clamp_min(MIN_REMAINING_TIME)).square().mean()
+    torch.testing.assert_close(loss, expected, rtol=1e-4, atol=0)

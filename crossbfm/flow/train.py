@@ -4,10 +4,10 @@ Each step draws ``batch_chunks`` chunks (a training clip uniformly, then a start
 ``eps ~ N(0, I)`` and a flow time ``t = sigmoid(n)``, ``n ~ N(0, 1)`` (logit-normal), forms the
 straight interpolant ``z_t = (1 - t) eps + t z_1`` and regresses the velocity field onto
 ``z_1 - eps`` (mean squared error per latent dimension). The model predicts the clean chunk
-(:class:`~crossbfm.flow.model.VelocityField`), so the velocity error is the clean-chunk error over
-``1 - t``; the loss is computed in that form, with ``1 - t`` floored at
-:data:`MIN_REMAINING_TIME` (0.05: the last time 20 sampling steps visit), so the rare draws of t
-near 1 do not blow up the loss. The conditions are masked: each of mode,
+(:class:`~crossbfm.flow.model.VelocityField`), so its velocity error is the clean-chunk error over
+``1 - t``; where ``1 - t`` is below :data:`MIN_REMAINING_TIME` (0.05: the last time 20 sampling
+steps visit) the error is weighed as if it were 0.05, so the rare draws of t near 1 do not blow up
+the loss. The conditions are masked: each of mode,
 history and motion is dropped independently per chunk with probability ``condition_dropout``
 (0.1), and history frames before the clip's start are masked out of the memory. AdamW, gradient
 clipping, constant learning rate.
@@ -38,7 +38,7 @@ from crossbfm.flow.model import FlowConfig, VelocityField
 
 CHECKPOINT_NAME = "training_state.safetensors"
 MIN_REMAINING_TIME = 0.05
-"""Floor of ``1 - t`` in the loss's conversion of clean-chunk error to velocity error."""
+"""Floor of ``1 - t`` in the loss's weighing of the velocity error (the clean-chunk error over ``1 - t``)."""
 TRAIN_STREAM, HELD_OUT_STREAM = 0, 1
 """Random streams: ``(seed, TRAIN_STREAM, step)`` for training steps, ``(seed, HELD_OUT_STREAM)`` for
 the held-out loss's fixed chunks, noise and times."""
@@ -97,10 +97,10 @@ def flow_matching_loss(
     t_ = t[:, None, None]
     z_t = (1.0 - t_) * noise + t_ * batch.target
     condition = batch.condition.dropped(keep[0], keep[1], keep[2], model.config.null_mode)
-    # |v_hat - (z_1 - eps)| = |z_1_hat - z_1| / (1 - t) on the straight interpolant
-    error = model.denoise(z_t, t, condition) - batch.target
-    remaining = (1.0 - t_).clamp_min(MIN_REMAINING_TIME)
-    return torch.mean((error / remaining) ** 2)
+    velocity_error = model(z_t, t, condition) - (batch.target - noise)
+    # = |z_1_hat - z_1| / (1 - t): where 1 - t < MIN_REMAINING_TIME, weighed as if it were that floor
+    weight = (1.0 - t_) / (1.0 - t_).clamp_min(MIN_REMAINING_TIME)
+    return torch.mean((weight * velocity_error) ** 2)
 
 
 def held_out_loss(model: VelocityField, sampler: ChunkSampler, config: FlowTrainConfig, device: torch.device) -> float:

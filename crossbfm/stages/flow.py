@@ -8,8 +8,7 @@ unit, ``generator``, writes ``flow.safetensors``, ``curves.mcap`` and ``metrics.
 engine's scratch folder. ``pipeline generate`` samples latent streams from it.
 
 Budgets: ``preset="embedded"`` (width 256, 2 layers, 4 heads; 6 epochs x 40 steps of 16 chunks:
-a few CPU minutes; the width stays at the latent's 256, since a narrower trunk cannot carry the
-noised latent it must turn into a velocity) and ``preset="paper"`` (the paper's model: width 512, 6 layers, 8 heads; 100
+a few CPU minutes) and ``preset="paper"`` (the paper's model: width 512, 6 layers, 8 heads; 100
 epochs x 1,000 steps of 256 chunks, a GPU's job with ``device="auto"``); ``width``, ``layers``,
 ``heads``, ``epochs``, ``steps_per_epoch`` and ``batch_chunks`` override either.
 """
