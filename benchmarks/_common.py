@@ -1,5 +1,5 @@
-"""What the benchmarks share: the machine's measured matmul peak (the MFU denominator), a device
-sync for timing, the command-line options and ending of the env benchmarks (``tracker.py``,
+"""What the benchmarks share: the machine's measured matmul peak (the MFU denominator), the clock
+it and the training steps are timed with, the command-line options and ending of the env benchmarks (``tracker.py``,
 ``evaluate.py``), a result table and the ``--json`` file.
 
 Not a benchmark itself; the scripts import it from their own folder (they are not a package).
@@ -16,28 +16,30 @@ from pathlib import Path
 from typing import Any
 
 
-def sync(device) -> None:
-    """Wait for the queued kernels of ``device`` (a ``torch.device``): a no-op on CPU."""
+def clock_s(device) -> float:
+    """The benchmarks' clock on ``device`` (a ``torch.device``): CPU seconds of this process on the
+    CPU, so other jobs on a shared machine slow neither a measurement nor its peak; on a GPU, wall
+    seconds after the queued kernels finish."""
     if device.type == "cuda":
         import torch
 
         torch.cuda.synchronize()
+        return time.perf_counter()
+    return time.process_time()
 
 
 def matmul_flops_per_s(device, size: int = 2048, repeats: int = 8) -> float:
-    """fp32 FLOP/s of ``size`` x ``size`` matmuls on ``device`` with torch's current threads:
-    the peak the benchmarks' model-FLOPs utilisation (MFU) is measured against."""
+    """fp32 FLOP/s of ``size`` x ``size`` matmuls on ``device`` with torch's current threads (per
+    CPU second on the CPU): the peak the benchmarks' model-FLOPs utilisation (MFU) is measured against."""
     import torch
 
     a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
     for _ in range(2):
         a @ b
-    sync(device)
-    start = time.perf_counter()
+    start = clock_s(device)
     for _ in range(repeats):
         a @ b
-    sync(device)
-    return repeats * 2.0 * size**3 / (time.perf_counter() - start)
+    return repeats * 2.0 * size**3 / (clock_s(device) - start)
 
 
 def mfu_row(achieved_flops_per_s: float, peak_flops_per_s: float) -> tuple[str, str, str, str]:

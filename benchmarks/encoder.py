@@ -7,7 +7,8 @@
   H = 256) on the synthetic corpus, reported as windows/s (window indices) and robot-windows/s;
 * MFU: the model FLOPs of those steps per second (analytic count: 2 FLOPs per multiply-add of every
   matmul, attention scores and mixing over the full window, backward = 2 x forward) against the
-  machine's own measured fp32 matmul FLOP/s on the same device and threads;
+  machine's own measured fp32 matmul FLOP/s on the same device and threads, both timed with
+  :func:`_common.clock_s` (CPU seconds of the process on the CPU, so rates are per CPU second);
 * streaming latency per frame on one CPU core (issue 18 target < 0.5 ms), one stream and R
   streams at once, for the sliding rotary encoder (after) and the restarting absolute one (before),
   each with the torch kernel and the fast one (``StreamingEncoder(fast=True)``, numpy), in one run
@@ -49,7 +50,7 @@ from crossbfm.encoder.synthetic import synthetic_corpus
 from crossbfm.encoder.train import TrainConfig, resolve_device, train_epoch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import figure_table, matmul_flops_per_s, mfu_row, sync, write_figures  # noqa: E402
+from _common import clock_s, figure_table, matmul_flops_per_s, mfu_row, write_figures  # noqa: E402
 
 LAFAN_FRAMES = 496_672
 PAPER_EPOCHS = 400
@@ -81,11 +82,9 @@ def training_step_s(robots: int, steps: int, device: torch.device, model_config:
     batches = [b for b in data.batches(0, config.batch_windows) if len(b.features) == 22 * robots][: steps + 1]
     alone = DataParallel(device=device)  # one process, no process group
     train_epoch(model, optimizer, batches[:1], config, alone, robots)  # warm-up
-    sync(device)
-    start = time.perf_counter()
+    start = clock_s(device)
     train_epoch(model, optimizer, batches[1:], config, alone, robots)
-    sync(device)
-    return (time.perf_counter() - start) / len(batches[1:])
+    return (clock_s(device) - start) / len(batches[1:])
 
 
 def streaming_ms(streams: int, positions: str = "rotary", frames: int = 512, rounds: int = 4) -> dict[str, dict]:
@@ -286,7 +285,7 @@ def main() -> None:
             "paper_budget_steps": PAPER_EPOCHS * steps_per_epoch,
             "paper_budget_hours": paper_h,
         }
-        table.add_row("train windows/s", f"{22 / step_s:.1f}", f"robot-windows/s {22 * args.robots / step_s:.1f}", "")
+        table.add_row("train windows/s (per CPU s on CPU)", f"{22 / step_s:.1f}", f"robot-windows/s {22 * args.robots / step_s:.1f}", "")
         table.add_row(*mfu_row(achieved, peak))
         table.add_row("paper 400 epochs LAFAN1", f"{paper_h:.1f} h", f"{PAPER_EPOCHS * steps_per_epoch} steps", "")
     streams = {
