@@ -1,5 +1,6 @@
 """The evaluate stage: tracking metrics by hand, the stage end to end on a small real store (goal
-reaching and the viewer's rollout beside its reference included), refusals."""
+reaching, the encoder variants in closed loop and the viewer's rollout beside its reference
+included), refusals."""
 
 from __future__ import annotations
 
@@ -35,6 +36,11 @@ EVALUATE = {
     "evaluate.goal_steps": 12,  # smoke trackers fall within a second: short goals get scored before that
     "evaluate.goal_transition_steps": 4,
     "evaluate.goal_window_steps": 5,
+    "evaluate.tracking_max_steps": 10,  # 0.2 s of each 4 s clip: the bookkeeping, cheaply
+    # a tiny variant set for the closed-loop variant columns: each 1-epoch variant trains in seconds
+    "encoder.leave_one_robot_out": True,
+    "encoder.data_fractions": (0.5,),
+    "encoder.bidirectional": True,
 }
 
 
@@ -123,11 +129,50 @@ def test_evaluate_writes_every_table_with_its_budget(evaluated):
             figures = feed[split]
             assert figures["clips"] == 2 and figures["steps"] > 0
             assert 0 <= figures["fall_rate"] <= 1 and figures["joint_mae_rad"] > 0 and figures["mpjpe_local_m"] > 0
+        # every clip (200 control steps) scored up to the cap of 10 steps, or to its fall
+        assert all(c["steps"] == 10 or (c["fell"] and c["steps"] < 10) for c in feed["per_clip"])
+    assert "; scored on the first 10 control steps of each clip" in report
     reward = json.loads((entry.unit_dir("t1__latent__seed0__reward") / "metrics.json").read_text())["reward"]
     for row in reward["tasks"].values():
         assert 0.0 <= row["source"] <= 1.0 and 0.0 <= row["target"] <= 1.0
     assert len(reward["tasks"]) + len(reward["not_prompted"]) + len(reward["not_applicable"]) == 41
     assert reward["not_applicable"] == []  # T1 has arm tips and knees: every task applies
+
+
+def test_each_causal_encoder_variant_drives_the_latent_tracker_in_closed_loop(evaluated):
+    entry = evaluated.entry("evaluate")
+    variant_units = sorted(n for n in entry.unit_names if "__variant__" in n)
+    # loro__g1 on its held-out robot only; bidirectional not rolled out; joint trackers take no latent
+    assert variant_units == [
+        "g1__latent__seed0__variant__fraction__0.5",
+        "g1__latent__seed0__variant__loro__g1",
+        "t1__latent__seed0__variant__fraction__0.5",
+        "t1__latent__seed0__variant__loro__t1",
+    ]
+    tracking = json.loads((entry.unit_dir("g1__latent__seed0__tracking") / "metrics.json").read_text())
+    report = entry.file("report.md").read_text()
+    section = report[report.index("## Encoder variants, closed-loop tracking (validation clips)") :]
+    section = section[: section.index("## Encoder variants, closed-loop tracking (train clips)")]
+    assert "8 envs x 2 iterations = 384 env steps, cpu (smoke budget" in section
+    assert "| g1 | bidirectional |" in section and "not applicable (not causal)" in section
+    random, oracle = (tracking["feeds"][f]["validation"]["joint_mae_rad"] for f in ("random_held", "oracle"))
+    with np.load(entry.unit_dir("g1__latent__seed0__tracking") / "rollout.npz") as unified:
+        unified_qpos = unified["qpos_encoder"]
+    for name, trained_on in (("loro__g1", ["t1"]), ("fraction__0.5", ["g1", "t1"])):
+        unit = entry.unit_dir(f"g1__latent__seed0__variant__{name}")
+        metrics = json.loads((unit / "metrics.json").read_text())
+        assert metrics["encoder_variant"]["name"] == name and metrics["encoder_variant"]["train_robots"] == trained_on
+        assert set(metrics["feeds"]) == {"encoder"}
+        figures = metrics["feeds"]["encoder"]["validation"]
+        assert figures["clips"] == 2 and figures["steps"] > 0 and figures["joint_mae_rad"] > 0
+        # the policy saw this variant's ẑ, not the unified encoder's: it moved differently
+        with np.load(unit / "rollout.npz") as executed:
+            qpos = executed["qpos_encoder"]
+        assert qpos.shape == unified_qpos.shape and not np.allclose(qpos, unified_qpos, equal_nan=True)
+        closed = (random - figures["joint_mae_rad"]) / (random - oracle)
+        row = next(line for line in section.splitlines() if line.startswith(f"| g1 | {name} |"))
+        assert f"| {closed:.4f} |" in row and f"| {figures['joint_mae_rad']:.4f} |" in row
+    assert "g1__loro__g1" in entry.metrics["variant_gap_closed"]
 
 
 def test_probe_decodes_more_pose_from_z_star_than_from_random_latents(evaluated):

@@ -1,4 +1,5 @@
-"""The evaluate report's tables from hand-made unit metrics: tracking, generalisation, goal, budgets."""
+"""The evaluate report's tables from hand-made unit metrics: tracking, generalisation, goal, encoder
+variants in closed loop, budgets."""
 
 from __future__ import annotations
 
@@ -6,7 +7,14 @@ import csv
 
 import pytest
 
-from crossbfm.evaluate.report import generalisation_rows, goal_rows, tracking_rows, write_report
+from crossbfm.evaluate.report import (
+    NOT_CAUSAL,
+    generalisation_rows,
+    goal_rows,
+    tracking_rows,
+    variant_rows,
+    write_report,
+)
 
 BUDGET = {"num_envs": 8, "iterations": 2, "env_steps": 384, "device": "cpu"}
 
@@ -84,3 +92,52 @@ def test_report_writes_the_goal_table_with_its_schedule_and_budget(tmp_path):
         tables = [r["table"] for r in csv.DictReader(f)]
     assert tables.count("goal") == 1 and tables.count("generalisation") == 1
     assert summary["goal_joint_mae_rad"] == {"g1": 0.2}
+
+
+def _variant_unit(name: str, train_robots: list[str], fraction: float | None, validation_mae: float) -> dict:
+    return {
+        "tracker": "g1__latent__seed0",
+        "conditioning": "latent",
+        "feeds": {"encoder": {"train": _figures(0.2), "validation": _figures(validation_mae)}},
+        "budget": BUDGET,
+        "encoder_variant": {
+            "name": name,
+            "train_robots": train_robots,
+            "hidden": 256,
+            "data_fraction": fraction,
+            "optimizer_steps": 40,
+            "epochs": 20,
+        },
+    }
+
+
+def test_variant_rows_set_each_variant_against_the_same_trackers_baselines(tmp_path):
+    rows = {
+        **_rows(),
+        "g1__latent__seed0__variant__fraction__0.25": _variant_unit("fraction__0.25", ["g1", "h1"], 0.25, 0.33),
+        "g1__latent__seed0__variant__loro__g1": _variant_unit("loro__g1", ["h1"], None, 0.40),
+    }
+    # the variant units leave the tracking table as it was
+    assert tracking_rows(rows, "validation") == tracking_rows(_rows(), "validation")
+    table = {r["variant"]: r for r in variant_rows(rows, "validation", ["bidirectional"])}
+    assert list(table) == ["bidirectional", "fraction__0.25", "loro__g1"]
+    quarter, held_out = table["fraction__0.25"], table["loro__g1"]
+    unified_closed = (0.55 - 0.30) / (0.55 - 0.15)
+    assert quarter["gap_closed"] == pytest.approx((0.55 - 0.33) / (0.55 - 0.15))
+    assert quarter["tracking_cost"] == pytest.approx(0.33 / 0.30 - 1)  # 10 % worse than the unified ẑ
+    assert quarter["gap_retained"] == pytest.approx((0.55 - 0.33) / (0.55 - 0.30))
+    assert quarter["unified_gap_closed"] == pytest.approx(unified_closed) and quarter["data"] == "0.25"
+    assert held_out["gap_closed"] == pytest.approx((0.55 - 0.40) / 0.40) and held_out["trained_on"] == "h1"
+    assert held_out["data"] == "all" and held_out["fall_rate"] == 0.5 and held_out["mpjpe_local_m"] == 0.04
+    assert table["bidirectional"] == {"robot": "g1", "seed": "seed0", "variant": "bidirectional", "status": NOT_CAUSAL}
+    assert variant_rows(rows, "train")[0]["joint_mae_rad"] == 0.2
+    summary = write_report(rows, tmp_path, not_causal_variants=["bidirectional"])
+    report = (tmp_path / "report.md").read_text()
+    section = report[report.index("## Encoder variants, closed-loop tracking (validation clips)") :]
+    assert "8 envs x 2 iterations = 384 env steps, cpu (smoke budget" in section
+    assert "| g1 | bidirectional |" + "  |" * 11 + " not applicable (not causal) |" in section
+    assert "| g1 | fraction__0.25 | g1,h1 | 0.25 | H 256, 40 optimizer steps (20 epochs) | 0.3300 |" in section
+    with open(tmp_path / "report.csv", newline="") as f:
+        tables = [r["table"] for r in csv.DictReader(f)]
+    assert tables.count("variants_validation") == 3 and tables.count("variants_train") == 3
+    assert summary["variant_gap_closed"]["g1__loro__g1"] == pytest.approx(0.375)

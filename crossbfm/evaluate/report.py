@@ -6,16 +6,22 @@ paper's gap closed = (random − inferred) / (random − oracle) with the held r
 "random". Generalisation: joint MAE of z* and ẑ on train vs validation clips, and the validation
 − train difference. Goal reaching: joint MAE to the goal pose over the last second before each
 switch with ẑ_goal vs random latents, falls and the peak joint acceleration during the on-sphere
-transitions. Probe: validation pose errors decoded from z*, ẑ and random z. A CPU smoke budget is
-stated as such on every table.
+transitions. Encoder variants (closed loop): the latent-conditioned tracker fed each variant's
+streaming ẑ instead of the unified encoder's, with its gap closed against the tracking unit's
+oracle and random runs, its cost relative to the unified ẑ (variant / unified joint MAE − 1) and
+the share of the unified ẑ's gap closed it retains; bidirectional variants are listed as not
+applicable (not causal). Probe: validation pose errors decoded from z*, ẑ and random z. A CPU smoke
+budget is stated as such on every table.
 """
 
 from __future__ import annotations
 
 import csv
 import io
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+
+from crossbfm.sweeps.report import gap_closed
 
 PAPER_ITERATIONS = 30_000
 
@@ -25,6 +31,12 @@ def _budget(budget: Mapping) -> str:
     if budget["iterations"] < PAPER_ITERATIONS:
         text += f" (smoke budget; the paper trains {PAPER_ITERATIONS:,} iterations x 4,096 envs)"
     return text
+
+
+def _tracking_budget(unit: Mapping) -> str:
+    """A tracking or variant unit's tracker budget, and the per-clip step cap it was scored under."""
+    cap = unit.get("max_steps_per_clip")
+    return _budget(unit["budget"]) + (f"; scored on the first {cap} control steps of each clip" if cap else "")
 
 
 def _fmt(value, digits: int = 4) -> str:
@@ -37,10 +49,10 @@ def tracking_rows(rows: Mapping[str, Mapping], split: str) -> list[dict]:
     """One row per robot x seed: joint vs latent (each feed), Δ_cond and gap closed on ``split``."""
     by_robot: dict[tuple[str, str], dict] = {}
     for m in rows.values():
-        if "feeds" not in m:
+        if "feeds" not in m or "encoder_variant" in m:
             continue
         robot, _, seed = m["tracker"].split("__")
-        row = by_robot.setdefault((robot, seed), {"robot": robot, "seed": seed, "budget": _budget(m["budget"])})
+        row = by_robot.setdefault((robot, seed), {"robot": robot, "seed": seed, "budget": _tracking_budget(m)})
         for feed, splits in m["feeds"].items():
             figures = splits.get(split) or {}
             key = "joint" if m["conditioning"] == "joint" else f"latent_{feed}"
@@ -52,13 +64,68 @@ def tracking_rows(rows: Mapping[str, Mapping], split: str) -> list[dict]:
         for feed in ("oracle", "encoder"):
             latent = row.get(f"latent_{feed}_joint_mae_rad")
             row[f"delta_cond_{feed}_rad"] = None if joint is None or latent is None else latent - joint
-        random, oracle, inferred = (row.get(f"latent_{f}_joint_mae_rad") for f in ("random_held", "oracle", "encoder"))
-        closed = None
-        if None not in (random, oracle, inferred) and abs(random - oracle) > 1e-12:
-            closed = (random - inferred) / (random - oracle)
-        row["gap_closed"] = closed
+        row["gap_closed"] = _gap_closed(row, row.get("latent_encoder_joint_mae_rad"))
         out.append(row)
     return out
+
+
+def _gap_closed(tracking_row: Mapping, inferred: float | None) -> float | None:
+    """(random − inferred) / (random − oracle) against a tracking row's held random and z* runs."""
+    random, oracle = (tracking_row.get(f"latent_{f}_joint_mae_rad") for f in ("random_held", "oracle"))
+    return None if None in (random, oracle, inferred) else gap_closed(random, oracle, inferred)
+
+
+NOT_CAUSAL = "not applicable (not causal)"
+
+
+def variant_rows(rows: Mapping[str, Mapping], split: str, not_causal_variants: Sequence[str] = ()) -> list[dict]:
+    """One row per robot x seed x encoder variant: the latent-conditioned tracker fed the variant's ẑ
+    on ``split``, beside the unified ẑ's figures of the same tracker (its tracking unit).
+
+    ``tracking_cost`` = variant / unified joint MAE − 1 (0.05: 5 % worse tracking);
+    ``gap_retained`` = the variant's gap closed / the unified ẑ's. ``not_causal_variants`` get one
+    row per latent-conditioned tracker saying :data:`NOT_CAUSAL`.
+    """
+    baselines = {(r["robot"], r["seed"]): r for r in tracking_rows(rows, split)}
+    out = []
+    for m in rows.values():
+        variant = m.get("encoder_variant")
+        if variant is None:
+            continue
+        robot, _, seed = m["tracker"].split("__")
+        figures = m["feeds"]["encoder"].get(split) or {}
+        base = baselines.get((robot, seed), {})
+        mae, unified = figures.get("joint_mae_rad"), base.get("latent_encoder_joint_mae_rad")
+        closed, unified_closed = _gap_closed(base, mae), base.get("gap_closed")
+        fraction = variant["data_fraction"]
+        out.append(
+            {
+                "robot": robot,
+                "seed": seed,
+                "variant": variant["name"],
+                "trained_on": ",".join(variant["train_robots"]),
+                "data": "all" if fraction is None else f"{fraction:g}",
+                "encoder_budget": f"H {variant['hidden']}, {variant['optimizer_steps']} optimizer steps "
+                f"({variant['epochs']} epochs)",
+                "budget": _tracking_budget(m),
+                "joint_mae_rad": mae,
+                "mpjpe_local_m": figures.get("mpjpe_local_m"),
+                "fall_rate": figures.get("fall_rate"),
+                "gap_closed": closed,
+                "unified_joint_mae_rad": unified,
+                "unified_gap_closed": unified_closed,
+                "tracking_cost": None if mae is None or not unified else mae / unified - 1.0,
+                "gap_retained": None if closed is None or not unified_closed else closed / unified_closed,
+                "status": "tracked",
+            }
+        )
+    latent_trackers = sorted(key for key, row in baselines.items() if "latent_oracle_joint_mae_rad" in row)
+    out += [
+        {"robot": robot, "seed": seed, "variant": name, "status": NOT_CAUSAL}
+        for robot, seed in latent_trackers
+        for name in not_causal_variants
+    ]
+    return sorted(out, key=lambda r: (r["robot"], r["seed"], r["variant"]))
 
 
 def generalisation_rows(rows: Mapping[str, Mapping]) -> list[dict]:
@@ -183,6 +250,22 @@ GOAL_COLUMNS = [
     ("encoder_mean_peak_joint_acc_rad_s2", "ẑ_goal mean transition peak"),
     ("random_peak_joint_acc_rad_s2", "random z peak joint acc."),
 ]
+VARIANT_COLUMNS = [
+    ("robot", "robot"),
+    ("variant", "encoder variant"),
+    ("trained_on", "trained on"),
+    ("data", "data"),
+    ("encoder_budget", "encoder budget"),
+    ("joint_mae_rad", "ẑ MAE [rad]"),
+    ("mpjpe_local_m", "ẑ mpjpe_local [m]"),
+    ("fall_rate", "ẑ falls"),
+    ("gap_closed", "gap closed"),
+    ("unified_joint_mae_rad", "unified ẑ MAE"),
+    ("unified_gap_closed", "unified gap closed"),
+    ("tracking_cost", "cost vs unified (MAE ratio − 1)"),
+    ("gap_retained", "gap retained (vs unified)"),
+    ("status", "status"),
+]
 PROBE_COLUMNS = [
     ("robot", "robot"),
     ("oracle_joint_mae_rad", "z* joints [rad]"),
@@ -194,8 +277,10 @@ PROBE_COLUMNS = [
 ]
 
 
-def write_report(rows: Mapping[str, Mapping], out_dir: Path) -> dict:
-    """Write ``report.md`` and ``report.csv`` (one CSV row per table row, a ``table`` column); return a summary."""
+def write_report(rows: Mapping[str, Mapping], out_dir: Path, not_causal_variants: Sequence[str] = ()) -> dict:
+    """Write ``report.md`` and ``report.csv`` (one CSV row per table row, a ``table`` column); return a summary.
+
+    ``not_causal_variants``: encoder variants that cannot stream (listed, not tracked)."""
     lines = ["# CrossBFM evaluation", ""]
     csv_rows: list[dict] = []
     for split in ("validation", "train"):
@@ -237,6 +322,23 @@ def write_report(rows: Mapping[str, Mapping], out_dir: Path) -> dict:
         lines += ["Trackers: " + "; ".join(sorted({r["budget"] for r in rewards})) + ".", ""]
         lines += _table(rewards, columns) + [""]
         csv_rows += [{"table": "reward", **r} for r in rewards]
+    for split in ("validation", "train"):
+        table = variant_rows(rows, split, not_causal_variants)
+        if not table:
+            continue
+        lines += [f"## Encoder variants, closed-loop tracking ({split} clips)", ""]
+        lines += [
+            "The latent-conditioned tracker fed each variant's streaming causal ẑ instead of the unified "
+            "encoder's; gap closed against the same tracker's z* and held random direction. A leave-one-robot-out "
+            "variant is tracked on its held-out robot only. Bidirectional variants cannot stream causally "
+            f"and are {NOT_CAUSAL}.",
+            "",
+        ]
+        budgets = sorted({r["budget"] for r in table if "budget" in r})
+        if budgets:
+            lines += ["Trackers: " + "; ".join(budgets) + ".", ""]
+        lines += _table(table, VARIANT_COLUMNS) + [""]
+        csv_rows += [{"table": f"variants_{split}", **r} for r in table]
     probe = probe_rows(rows)
     if probe:
         lines += ["## Decoding probe (validation clips, no policy)", ""]
@@ -258,6 +360,11 @@ def write_report(rows: Mapping[str, Mapping], out_dir: Path) -> dict:
         "probe": {r["robot"]: {k: v for k, v in r.items() if k.endswith("_mae_rad")} for r in probe},
         "reward_gain": {r["robot"]: r["gain"] for r in rewards},
         "goal_joint_mae_rad": {r["robot"]: r.get("encoder_joint_mae_rad") for r in goals},
+        "variant_gap_closed": {
+            f"{r['robot']}__{r['variant']}": r["gap_closed"]
+            for r in variant_rows(rows, "validation")
+            if r["status"] == "tracked"
+        },
     }
 
 

@@ -124,10 +124,11 @@ class TrackerRollout:
         """``(N, d)`` the latent of every corpus row; assign in place to change what the policy sees."""
         return self.command.latent_table
 
-    def run(self) -> TrackingRun:
+    def run(self, max_steps: int = 0) -> TrackingRun:
         """Every clip from its start to its end or its first fall. mjlab's reset already advances
         the command to frame 1; each step is scored against the frame its observation carried
-        (as mjlab's rewards are), so frames ``1 .. L - 2`` of an ``L``-frame clip are scored."""
+        (as mjlab's rewards are), so frames ``1 .. L - 2`` of an ``L``-frame clip are scored;
+        ``max_steps > 0`` stops each clip after that many scored steps (frames ``1 .. max_steps``)."""
         import torch
 
         env, command = self.env, self.command
@@ -141,6 +142,8 @@ class TrackerRollout:
             joint_error = torch.zeros(n, device=self.device)
             body_error = torch.zeros(n, device=self.device)
             lengths = torch.as_tensor(self.lengths, device=self.device)
+            if max_steps > 0:
+                lengths = lengths.clamp(max=max_steps + 2)
             executed = torch.full((len(command.latent_table), self.robot.model.nq), torch.nan, device=self.device)
             origins = unwrapped.scene.env_origins
             while active.any():

@@ -21,6 +21,12 @@ Units:
   each task's target-side prompt (the robot's encoder over its cached train corpus) and source-side
   prompt (the G1 labels over G1's states) held for 300 steps, scored on the second half
   (:mod:`crossbfm.evaluate.reward_eval`); the robot's quantile-transported arm bands in ``bands.md``.
+* ``<robot>__latent__seed<k>__variant__<variant>``: closed-loop columns of the encoder variants
+  (:func:`closed_loop_variants`): the same tracking rollouts as the tracking unit, the
+  latent-conditioned tracker fed that variant's streaming causal ẑ instead of the unified
+  encoder's (per-robot encoders on their own robot, a leave-one-robot-out variant on its held-out
+  robot, data-scaling fractions and widths on every robot they score). Bidirectional variants
+  cannot stream causally: no unit, the report marks them "not applicable (not causal)".
 * ``<robot>__probe``: a decoder trained on the train clips maps z to the robot's pose (slot angles,
   key bodies in the heading frame); validation errors with z*, ẑ and random z (:mod:`crossbfm.evaluate.probe`).
 
@@ -29,8 +35,8 @@ Reward tasks a robot lacks the key bodies for (arm tips, knees) are listed as no
 ``finalize`` writes ``report.md`` and ``report.csv``: tracking (joint vs latent, Δ_cond = latent −
 joint, the paper's gap closed = (random − inferred) / (random − oracle)), generalisation (train vs
 validation, oracle vs inferred), goal reaching, reward prompting (source vs target per category,
-gain) and the probe, each table with the budget its trackers came from; ``learning_curves.png``
-from the trackers.
+gain), the encoder variants' closed-loop tracking and the probe, each table with the budget its
+trackers came from; ``learning_curves.png`` from the trackers.
 """
 
 from __future__ import annotations
@@ -42,15 +48,21 @@ from pathlib import Path
 from typing import Literal
 
 from crossbfm.errors import ConfigError, InputError
-from crossbfm.pipeline.stage import Params, Stage, StageContext, UnitRecord, UnitSpec, unit_name
+from crossbfm.pipeline.stage import Params, Stage, StageContext, StageEntry, UnitRecord, UnitSpec, unit_name
+from crossbfm.stages.tracker import ENCODER_VARIANT
 
 TRACKING = "tracking"
 PROBE = "probe"
 REWARD = "reward"
 GOAL = "goal"
-MODES = (TRACKING, GOAL, REWARD, PROBE)
-POLICY_MODES = (TRACKING, GOAL, REWARD)
-"""Modes that roll a tracker out; goal and reward prompting need the latent-conditioned one."""
+VARIANTS = "variants"
+MODES = (TRACKING, GOAL, REWARD, VARIANTS, PROBE)
+POLICY_MODES = (TRACKING, GOAL, REWARD, VARIANTS)
+"""Modes that roll a tracker out; all but tracking need the latent-conditioned one."""
+VARIANT_UNIT = "variant"
+"""Variant units are named ``<tracker>__variant__<encoder variant>``."""
+VARIANT_KEYS = ("train_robots", "hidden", "data_fraction", "optimizer_steps", "epochs")
+"""What a variant unit records of its encoder variant (from the encoder stage's unit metrics)."""
 GOAL_PARAMS = ("goal_sequences", "goals_per_sequence", "goal_steps", "goal_transition_steps", "goal_window_steps")
 ROLLOUT_FILE = "rollout.npz"
 """A tracking unit's executed ``qpos`` per feed on its ``reference.npz`` rows (the viewer reads it)."""
@@ -77,6 +89,9 @@ class EvaluateParams(Params):
     """Control steps of the on-sphere interpolation into the next goal (0.5 s)."""
     goal_window_steps: int = 50
     """Last control steps of each goal scored against the goal pose (the last second)."""
+    tracking_max_steps: int = 0
+    """Tracking (and the variant units): score at most this many control steps (50 Hz) of each
+    clip, 0 for the whole clip; a CPU budget for long clips, stated in the report's tables."""
     threads: int = 1
 
 
@@ -86,17 +101,19 @@ class EvaluateStage(Stage):
     inputs = ("ingest", "retarget", "align", "label", "encoder", "tracker")
     libraries = ("numpy", "torch", "mujoco", "mjlab", "mujoco-warp", "warp-lang", "rsl-rl-lib")
     description = "closed-loop tracking (4 latent feeds), goal reaching and reward prompting with the trackers, decoding probe, report"
-    unit_scoped_params = ("modes", *GOAL_PARAMS)
-    """The goal parameters reach only the goal units, through their fingerprint."""
+    unit_scoped_params = ("modes", "tracking_max_steps", *GOAL_PARAMS)
+    """The goal parameters reach only the goal units, ``tracking_max_steps`` the tracking and
+    variant units, through their fingerprints."""
 
     def validate(self, ctx: StageContext) -> None:
         p: EvaluateParams = ctx.params
         bad = sorted(set(p.modes) - set(MODES))
         if bad or not p.modes:
             raise ConfigError(f"evaluate.modes {list(p.modes)}: choose from {list(MODES)}")
-        if p.hold_steps < 2 or p.probe_epochs < 1:
+        if p.hold_steps < 2 or p.probe_epochs < 1 or p.tracking_max_steps < 0:
             raise ConfigError(
-                f"evaluate.hold_steps >= 2 and evaluate.probe_epochs >= 1 needed; got {p.hold_steps}, {p.probe_epochs}"
+                "evaluate.hold_steps >= 2, evaluate.probe_epochs >= 1 and evaluate.tracking_max_steps >= 0 needed; "
+                f"got {p.hold_steps}, {p.probe_epochs}, {p.tracking_max_steps}"
             )
         if GOAL in p.modes:
             if p.goal_sequences < 1 or p.goals_per_sequence < 1:
@@ -132,9 +149,20 @@ class EvaluateStage(Stage):
                     continue
                 modes = [m for m in POLICY_MODES if m in p.modes]
                 if tracker.split("__")[1] != "latent":
-                    modes = [TRACKING] if TRACKING in modes else []  # prompting needs the latent-conditioned policy
+                    modes = [TRACKING] if TRACKING in modes else []  # the others need the latent-conditioned policy
                 for mode in modes:
                     mode_reads = {**reads, "tracker": (tracker,)}
+                    if mode == VARIANTS:
+                        specs += [
+                            UnitSpec(
+                                f"{tracker}__{VARIANT_UNIT}__{variant}",
+                                reads={**mode_reads, "encoder": (variant,)},
+                                fingerprint={"tracking_max_steps": p.tracking_max_steps},
+                                labels={"robot": robot, "tracker": tracker, "mode": mode, "variant": variant},
+                            )
+                            for variant in closed_loop_variants(ctx.input("encoder"), robot)
+                        ]
+                        continue
                     if mode == REWARD:  # the source side prompts from G1's states
                         mode_reads["retarget"] = tuple(
                             sorted({*reads["retarget"], *(unit_name(c, "g1") for c in clips)})
@@ -143,7 +171,7 @@ class EvaluateStage(Stage):
                         UnitSpec(
                             f"{tracker}__{mode}",
                             reads=mode_reads,
-                            fingerprint={"goal": {k: getattr(p, k) for k in GOAL_PARAMS}} if mode == GOAL else {},
+                            fingerprint=_mode_fingerprint(p, mode),
                             labels={"robot": robot, "tracker": tracker, "mode": mode},
                         )
                     )
@@ -161,7 +189,7 @@ class EvaluateStage(Stage):
         elif unit.labels["mode"] == GOAL:
             metrics = _goal(ctx, unit.labels["robot"], unit.labels["tracker"], out_dir)
         else:
-            metrics = _tracking(ctx, unit.labels["robot"], unit.labels["tracker"], out_dir)
+            metrics = _tracking(ctx, unit.labels["robot"], unit.labels["tracker"], out_dir, unit.labels.get("variant"))
         metrics["skipped_clips"] = skipped_clips(ctx)
         (out_dir / "metrics.json").write_text(json.dumps(metrics, sort_keys=True, indent=1, allow_nan=True) + "\n")
         return _finite(metrics)
@@ -171,7 +199,31 @@ class EvaluateStage(Stage):
 
         rows = {name: dict(record.metrics) for name, record in units.items()}
         write_learning_curves(ctx.input("tracker"), out_dir / "learning_curves.png")
-        return write_report(rows, out_dir)
+        encoder = ctx.input("encoder")
+        not_causal = [n for n in encoder.unit_names if not encoder.unit(n)["metrics"]["causal"]]
+        return write_report(rows, out_dir, not_causal_variants=not_causal if VARIANTS in ctx.params.modes else ())
+
+
+def _mode_fingerprint(p: EvaluateParams, mode: str) -> dict:
+    """The unit-scoped parameters a mode's units depend on."""
+    if mode == GOAL:
+        return {"goal": {k: getattr(p, k) for k in GOAL_PARAMS}}
+    return {"tracking_max_steps": p.tracking_max_steps} if mode == TRACKING else {}
+
+
+def closed_loop_variants(encoder: StageEntry, robot: str) -> list[str]:
+    """The encoder variants (other than ``unified``, which the tracking unit already feeds) whose
+    streaming ẑ drives ``robot``'s latent-conditioned tracker: causal ones that score the robot; a
+    variant that holds robots out (leave one robot out) only on its held-out robots."""
+    chosen = []
+    for name in encoder.unit_names:
+        m = encoder.unit(name)["metrics"]
+        if name == ENCODER_VARIANT or not m["causal"] or robot not in m["eval_robots"]:
+            continue
+        held_out = set(m["eval_robots"]) - set(m["train_robots"])
+        if not held_out or robot in held_out:
+            chosen.append(name)
+    return chosen
 
 
 def _clips(ctx: StageContext) -> tuple[str, ...]:
@@ -202,12 +254,15 @@ def _split(ctx: StageContext) -> dict[str, tuple[str, ...]]:
     }
 
 
-def _tracking(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> dict:
+def _tracking(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path, variant: str | None = None) -> dict:
+    """Roll ``tracker`` out on every clip per feed: the joint-conditioned one on its reference; the
+    latent-conditioned one on :func:`_latent_feeds`, or, for an encoder ``variant``, on that
+    variant's ẑ alone (feed ``encoder``)."""
     from crossbfm.evaluate.rollout import TrackerRollout, summarise
     from crossbfm.release.motion_npz import write_npz
     from crossbfm.robots import compile_robot
     from crossbfm.stages.retarget import recorded_robot
-    from crossbfm.stages.tracker import build_references, resolve_device
+    from crossbfm.stages.tracker import build_references, resolve_device, variant_encoder
     from crossbfm.tracker.corpus import write_corpus
 
     p: EvaluateParams = ctx.params
@@ -221,18 +276,19 @@ def _tracking(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -
     policy = tracker_entry.unit_dir(tracker) / "policy.pt"
     rollout = TrackerRollout(robot, policy, corpus, device=resolve_device(p.device))
     try:
-        feeds = (
-            {"reference": None}
-            if rollout.conditioning == "joint"
-            else _latent_feeds(ctx, robot, references, clips, p.seed)
-        )
+        if rollout.conditioning == "joint":
+            feeds = {"reference": None}
+        elif variant is None:
+            feeds = _latent_feeds(ctx, robot, references, clips, p.seed)
+        else:
+            feeds = {"encoder": _inferred_latents(ctx, variant_encoder(ctx, variant), robot, clips)}
         oracle = rollout.latent_table.clone()
         result: dict = {"robot": robot_name, "tracker": tracker, "conditioning": rollout.conditioning, "feeds": {}}
         executed = {}
         for feed, table in feeds.items():
             if table is not None:
                 rollout.latent_table[:] = table
-            run = rollout.run()
+            run = rollout.run(p.tracking_max_steps)
             rollout.latent_table[:] = oracle
             result["feeds"][feed] = {split: summarise(run.clips, list(names)) for split, names in splits.items()}
             result["feeds"][feed]["per_clip"] = [r.__dict__ for r in run.clips]
@@ -242,22 +298,47 @@ def _tracking(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -
     write_npz(out_dir / ROLLOUT_FILE, executed)
     tracker_metrics = json.loads((tracker_entry.unit_dir(tracker) / "metrics.json").read_text())
     result["budget"] = tracker_metrics["budget"]
+    result["max_steps_per_clip"] = p.tracking_max_steps or None
+    if variant is not None:
+        trained = ctx.input("encoder").unit(variant)["metrics"]
+        result["encoder_variant"] = {"name": variant, **{k: trained[k] for k in VARIANT_KEYS}}
     return result
 
 
 def _latent_feeds(ctx: StageContext, robot, references, clips: Sequence[str], seed: int) -> dict:
     """``feed -> (N, 256)`` latent table over the evaluation corpus rows (clips in order)."""
+    from functools import partial
+
+    import numpy as np
+    import torch
+
+    from crossbfm.evaluate.probe import random_latents
+    from crossbfm.stages.tracker import unified_encoder
+
+    oracle = np.concatenate([r.latent for r in references])
+    held = random_latents(len(references), seed=seed)
+    held_rows = np.concatenate([np.repeat(held[i : i + 1], r.num_frames, axis=0) for i, r in enumerate(references)])
+    shuffled = oracle[np.random.default_rng(seed).permutation(len(oracle))]
+    as_tensor = partial(torch.as_tensor, dtype=torch.float32)
+    return {
+        "oracle": as_tensor(oracle),
+        "encoder": _inferred_latents(ctx, unified_encoder(ctx), robot, clips),
+        "random_held": as_tensor(held_rows),
+        "random_shuffled": as_tensor(shuffled),
+    }
+
+
+def _inferred_latents(ctx: StageContext, encoder, robot, clips: Sequence[str]):
+    """``(N, 256)`` the robot's streaming causal ẑ of ``encoder`` (model, context frames) over the
+    evaluation corpus rows: each clip encoded at the ingest frame rate, resampled to 50 Hz."""
     import numpy as np
     import torch
 
     from crossbfm.datasets.reference_motion import resample_latent
-    from crossbfm.evaluate.probe import random_latents
     from crossbfm.stages.encoder import read_split
-    from crossbfm.stages.tracker import encode_clip, unified_encoder
+    from crossbfm.stages.tracker import encode_clip
     from crossbfm.tracker.task import CONTROL_RATE_HZ
 
-    oracle = np.concatenate([r.latent for r in references])
-    encoder = unified_encoder(ctx)
     _, _, fps = read_split(ctx.input("ingest").file("catalog.json"))
     inferred = [
         resample_latent(
@@ -265,16 +346,7 @@ def _latent_feeds(ctx: StageContext, robot, references, clips: Sequence[str], se
         )
         for clip in clips
     ]
-    held = random_latents(len(references), seed=seed)
-    held_rows = np.concatenate([np.repeat(held[i : i + 1], r.num_frames, axis=0) for i, r in enumerate(references)])
-    shuffled = oracle[np.random.default_rng(seed).permutation(len(oracle))]
-    tables = {
-        "oracle": oracle,
-        "encoder": np.concatenate(inferred),
-        "random_held": held_rows,
-        "random_shuffled": shuffled,
-    }
-    return {k: torch.as_tensor(v, dtype=torch.float32) for k, v in tables.items()}
+    return torch.as_tensor(np.concatenate(inferred), dtype=torch.float32)
 
 
 def _reward(ctx: StageContext, robot_name: str, tracker: str, out_dir: Path) -> dict:

@@ -242,14 +242,20 @@ def build_references(ctx: StageContext, robot, clips: Sequence[str], latent_sour
 
 def unified_encoder(ctx: StageContext):
     """The encoder stage's unified variant and its inference context (frames)."""
+    return variant_encoder(ctx, ENCODER_VARIANT)
+
+
+def variant_encoder(ctx: StageContext, variant: str):
+    """The encoder stage's ``variant`` (``unified``, ``loro__h1``, ...) and its inference context (frames)."""
     from crossbfm.encoder.checkpoint import load_encoder
 
     entry = ctx.input("encoder")
     try:
-        path = entry.unit_dir(ENCODER_VARIANT) / "encoder.safetensors"
+        path = entry.unit_dir(variant) / "encoder.safetensors"
     except KeyError:
         raise InputError(
-            f"tracker.latent_source = 'encoder' needs the encoder stage's {ENCODER_VARIANT!r} variant"
+            f"the encoder stage has no {variant!r} variant (variants there: {entry.unit_names}); "
+            "the unified one is on by default (encoder.unified = true)"
         ) from None
     return load_encoder(path), int(entry.params["context_frames"])
 
