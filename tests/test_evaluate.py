@@ -231,7 +231,7 @@ def test_goal_reaching_scores_each_goal_from_standing(evaluated):
 
 def test_view_shows_each_rollout_beside_its_reference(evaluated, tmp_path):
     import mujoco
-    from test_viewer import _column, _read_rrd, _toml
+    from test_viewer import _column, _read_rrd
     from typer.testing import CliRunner
 
     from crossbfm.pipeline.cli import app
@@ -239,7 +239,7 @@ def test_view_shows_each_rollout_beside_its_reference(evaluated, tmp_path):
 
     clip = read_split(evaluated.entry("ingest").file("catalog.json"))[1][0]  # a validation clip
     out = tmp_path / "rollout.rrd"
-    sets = [arg for key, value in EVALUATE.items() for arg in ("--set", f"{key}={_toml(value)}")]
+    sets = [arg for key, value in EVALUATE.items() for arg in ("--set", f"{key}={json.dumps(value)}")]  # TOML values
     result = CliRunner().invoke(
         app,
         [
