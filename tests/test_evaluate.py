@@ -236,6 +236,7 @@ def test_view_shows_each_rollout_beside_its_reference(evaluated, tmp_path):
 
     from crossbfm.pipeline.cli import app
     from crossbfm.stages.encoder import read_split
+    from crossbfm.viewer.data import load_rollouts
 
     clip = read_split(evaluated.entry("ingest").file("catalog.json"))[1][0]  # a validation clip
     out = tmp_path / "rollout.rrd"
@@ -289,3 +290,7 @@ def test_view_shows_each_rollout_beside_its_reference(evaluated, tmp_path):
         _column(chunks["/rollout_joint_error/t1__latent__seed0__encoder"], "Scalars:scalars").tolist()
     ).reshape(-1)
     np.testing.assert_allclose(errors, np.abs(qpos[:, 7:] - joint_ref).mean(axis=1), atol=1e-6)
+    # a rollout that ended at the step cap did not fall: the flag is the evaluate unit's own
+    per_clip = evaluated.entry("evaluate").unit("t1__latent__seed0__tracking")["metrics"]["feeds"]["encoder"]["per_clip"]
+    rollout = load_rollouts(evaluated, clip, ["t1"], "encoder")["t1__latent__seed0__encoder"]
+    assert rollout.fell == next(r["fell"] for r in per_clip if r["clip"] == clip)

@@ -194,8 +194,10 @@ def load_rollouts(pipeline, clip: str, robots: list[str], feed: str) -> dict[str
             qpos = executed[f"qpos_{unit_feed}"][rows].astype(np.float64)
             joint_ref = reference["joint_pos"][rows]
             rate_hz = float(reference["rate_hz"][0])
+        per_clip = evaluate.unit(unit)["metrics"]["feeds"][unit_feed]["per_clip"]
+        fell = next(bool(r["fell"]) for r in per_clip if r["clip"] == clip)  # not a step cap's end
         # rows without a scored step are NaN: before the first (the reset already advanced the
-        # reference), from the fall on, and the last frame
+        # reference), from the fall on, after a step cap, and the last frame
         finite = np.isfinite(qpos).all(axis=1)
         first = int(np.argmax(finite)) if finite.any() else len(qpos)
         end = first + (int(np.argmin(finite[first:])) if not finite[first:].all() else len(qpos) - first)
@@ -207,7 +209,7 @@ def load_rollouts(pipeline, clip: str, robots: list[str], feed: str) -> dict[str
             first,
             qpos[first:end],
             np.abs(qpos[first:end, 7:] - joint_ref[first:end]).mean(axis=1),
-            fell=end < len(qpos) - 1,
+            fell=fell,
         )
     return rollouts
 
