@@ -291,6 +291,6 @@ def test_view_shows_each_rollout_beside_its_reference(evaluated, tmp_path):
     ).reshape(-1)
     np.testing.assert_allclose(errors, np.abs(qpos[:, 7:] - joint_ref).mean(axis=1), atol=1e-6)
     # a rollout that ended at the step cap did not fall: the flag is the evaluate unit's own
-    per_clip = evaluated.entry("evaluate").unit("t1__latent__seed0__tracking")["metrics"]["feeds"]["encoder"]["per_clip"]
+    per_clip = json.loads((unit / "metrics.json").read_text())["feeds"]["encoder"]["per_clip"]
     rollout = load_rollouts(evaluated, clip, ["t1"], "encoder")["t1__latent__seed0__encoder"]
     assert rollout.fell == next(r["fell"] for r in per_clip if r["clip"] == clip)

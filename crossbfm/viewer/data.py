@@ -10,6 +10,7 @@ are at the control rate.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -194,7 +195,7 @@ def load_rollouts(pipeline, clip: str, robots: list[str], feed: str) -> dict[str
             qpos = executed[f"qpos_{unit_feed}"][rows].astype(np.float64)
             joint_ref = reference["joint_pos"][rows]
             rate_hz = float(reference["rate_hz"][0])
-        per_clip = evaluate.unit(unit)["metrics"]["feeds"][unit_feed]["per_clip"]
+        per_clip = json.loads((directory / "metrics.json").read_text())["feeds"][unit_feed]["per_clip"]
         fell = next(bool(r["fell"]) for r in per_clip if r["clip"] == clip)  # not a step cap's end
         # rows without a scored step are NaN: before the first (the reset already advanced the
         # reference), from the fall on, after a step cap, and the last frame
