@@ -22,6 +22,8 @@ _SERVER = r"""
 import json, os, sys, traceback
 from crossbfm.pipeline import cli
 
+cli.app  # the typer app, imported once here rather than in every child
+
 for line in sys.stdin:
     request = json.loads(line)
     sys.stdout.flush()

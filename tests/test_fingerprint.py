@@ -112,9 +112,9 @@ class LinesStage(Stage):
 
 STAGES = (LinesStage,)
 """
-NOT_FOR_A_NO_OP_RUN = (*HEAVY_MODULES, "rich", "multiprocessing", "concurrent.futures")
-"""What a run with every stage cached must not import (pydantic it does: typer 0.29 converts
-every non-flag option's value through a pydantic TypeAdapter)."""
+NOT_FOR_A_NO_OP_RUN = (*HEAVY_MODULES, "rich", "multiprocessing", "concurrent.futures", "typer", "pydantic")
+"""What a run with every stage cached must not import: a plain ``run`` command line is read
+without typer (which would import pydantic to convert every non-flag option's value)."""
 
 
 def test_a_no_op_run_imports_no_numerical_library_nor_rich_nor_multiprocessing(tmp_path):

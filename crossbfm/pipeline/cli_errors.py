@@ -1,6 +1,8 @@
 """How the ``pipeline`` command ends: one line on stderr and a documented exit code, never a traceback.
 
-:func:`run_cli` calls the typer app outside its standalone mode and maps what comes back:
+:func:`run_cli` calls the typer app outside its standalone mode and maps what comes back, and
+:func:`run_guarded` maps the same way what a command run without typer raises (the plain ``run``
+command lines of :mod:`crossbfm.pipeline.cli_run`):
 
 * the toolkit's errors (:class:`~crossbfm.errors.CrossBFMError`): ``error: <message>``, the class's code;
 * usage errors (unknown command or option, bad or missing value): one line naming the problem,
@@ -16,11 +18,9 @@ import difflib
 import sys
 import tempfile
 import traceback
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from types import ModuleType
 from typing import Any
-
-import typer
 
 from crossbfm.errors import CrossBFMError
 
@@ -99,26 +99,39 @@ def _save_traceback(exc: BaseException) -> str:
         return f.name
 
 
-def run_cli(app: typer.Typer, args: Sequence[str] | None = None, prog_name: str = "pipeline") -> int:
-    """Run ``app`` and return the exit code, having printed at most one error line to stderr."""
+def run_cli(app: Any, args: Sequence[str] | None = None, prog_name: str = "pipeline") -> int:
+    """Run the typer ``app`` and return the exit code, having printed at most one error line to stderr."""
+    import typer
+
     exceptions = click_exceptions()
+
+    def call() -> Any:
+        try:
+            return app(args=None if args is None else list(args), prog_name=prog_name, standalone_mode=False)
+        except typer.Abort:  # an interrupted prompt
+            return INTERRUPTED_EXIT
+        except typer.Exit as exc:
+            return exc.exit_code
+        except exceptions.UsageError as exc:
+            print(f"error: {usage_message(exc, exceptions)}", file=sys.stderr)
+            return USAGE_EXIT
+        except exceptions.ClickException as exc:
+            print(f"error: {exc.format_message()}", file=sys.stderr)
+            return exc.exit_code
+
+    return run_guarded(call)
+
+
+def run_guarded(call: Callable[[], Any]) -> int:
+    """Call ``call`` (a command) and return its exit code, having printed at most one error line to
+    stderr: the toolkit's errors with their codes, Ctrl-C, operating-system errors and bugs."""
     try:
-        code = app(args=None if args is None else list(args), prog_name=prog_name, standalone_mode=False)
+        code = call()
     except CrossBFMError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         code = INTERRUPTED_EXIT
-    except typer.Abort:  # an interrupted prompt
-        code = INTERRUPTED_EXIT
-    except typer.Exit as exc:
-        code = exc.exit_code
-    except exceptions.UsageError as exc:
-        print(f"error: {usage_message(exc, exceptions)}", file=sys.stderr)
-        return USAGE_EXIT
-    except exceptions.ClickException as exc:
-        print(f"error: {exc.format_message()}", file=sys.stderr)
-        return exc.exit_code
     except BrokenPipeError:  # `pipeline show x | head`
         return 0
     except OSError as exc:

@@ -1,4 +1,8 @@
-"""Options every ``pipeline`` command that opens a workspace shares, and opening it from them."""
+"""Options every ``pipeline`` command that opens a workspace shares, and opening it from them.
+
+The option types (``Workspace``, ``ConfigFile``, ...) are built on first use: opening a workspace
+(a plain ``run`` command line, :mod:`crossbfm.pipeline.cli_run`) does not import typer.
+"""
 
 from __future__ import annotations
 
@@ -6,22 +10,40 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any
 
-import typer
-
 from crossbfm.pipeline.config import parse_override
 
-Workspace = Annotated[Path, typer.Option("--workspace", "-w", help="Workspace folder holding the store.")]
-ConfigFile = Annotated[
-    Path | None, typer.Option("--config", "-c", help="TOML configuration (default: <workspace>/pipeline.toml).")
-]
-Sets = Annotated[
-    list[str] | None, typer.Option("--set", "-s", help="Override a parameter: stage.param=value (repeatable).")
-]
-Graph = Annotated[str | None, typer.Option("--graph", help="Extension stage graph, module:ATTR.", hidden=True)]
-Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="Only errors.")]
-Last = Annotated[
-    bool, typer.Option("--last", help="Use the configuration the last run in this workspace resolved (with its --set).")
-]
+OPTION_TYPES = ("Workspace", "ConfigFile", "Sets", "Graph", "Quiet", "Last")
+
+
+def _option_types() -> dict[str, Any]:
+    import typer
+
+    return {
+        "Workspace": Annotated[Path, typer.Option("--workspace", "-w", help="Workspace folder holding the store.")],
+        "ConfigFile": Annotated[
+            Path | None,
+            typer.Option("--config", "-c", help="TOML configuration (default: <workspace>/pipeline.toml)."),
+        ],
+        "Sets": Annotated[
+            list[str] | None,
+            typer.Option("--set", "-s", help="Override a parameter: stage.param=value (repeatable)."),
+        ],
+        "Graph": Annotated[str | None, typer.Option("--graph", help="Extension stage graph, module:ATTR.", hidden=True)],
+        "Quiet": Annotated[bool, typer.Option("--quiet", "-q", help="Only errors.")],
+        "Last": Annotated[
+            bool,
+            typer.Option(
+                "--last", help="Use the configuration the last run in this workspace resolved (with its --set)."
+            ),
+        ],
+    }
+
+
+def __getattr__(name: str) -> Any:
+    if name not in OPTION_TYPES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals().update(_option_types())
+    return globals()[name]
 
 
 def open_from_options(
