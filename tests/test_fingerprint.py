@@ -177,6 +177,17 @@ def test_a_code_fingerprint_is_reused_while_its_sources_and_their_folders_are_un
     assert code_key() == edited and len(computed) == 3
 
 
+def test_a_code_fingerprint_is_guarded_by_the_file_of_every_module_it_covers():
+    """The files whose stat signatures keep a stage's code fingerprint are its modules' own
+    (``crossbfm/a/b.py`` or ``crossbfm/a/b/__init__.py``) in the checkout being planned."""
+    package_dir = Path(fingerprint.__file__).resolve().parents[1]
+    for stage in DEFAULT_STAGES:
+        for name in fingerprint.code_modules(stage.__module__):
+            parts = name.split(".")[1:]
+            module_file = package_dir.joinpath(*parts[:-1], f"{parts[-1]}.py") if parts else None
+            assert reuse.source_file(name) in {module_file, package_dir.joinpath(*parts, "__init__.py")}, name
+
+
 @pytest.mark.parametrize(
     "package",
     ["crossbfm.bfm", "crossbfm.encoder", "crossbfm.flow", "crossbfm.release", "crossbfm.retarget", "crossbfm.robots"],

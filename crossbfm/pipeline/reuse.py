@@ -15,13 +15,14 @@ Planning imports this module, stages do not: it is outside every stage's code fi
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import sys
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from crossbfm.pipeline import fingerprint
-from crossbfm.pipeline.fingerprint import AstCache, FileDigestCache
+from crossbfm.pipeline.fingerprint import AstCache, FileDigestCache, stat_signature
 
 _PACKAGE_DIR = Path(__file__).resolve().parents[1]
 _INTACT = "checked out"
@@ -30,12 +31,13 @@ _INTACT = "checked out"
 class ReuseCache(FileDigestCache):
     """A workspace's file-digest cache that also remembers results only once they are known good."""
 
-    def unchanged(self, key: str, files: Iterable[Path]) -> str | None:
-        """The value remembered under ``key`` while it covers exactly ``files`` and each is unchanged."""
+    def remembered(self, key: str, signatures: dict[str, list[int]]) -> str | None:
+        """The value remembered under ``key`` with exactly these files' ``signatures`` (:func:`signatures`):
+        ``None`` once a file is added, dropped or changed."""
         entry = self._get(key)
-        if not fingerprint._valid_digest_entry(entry) or set(entry[1]) != {str(f) for f in files}:
-            return None
-        return entry[0] if fingerprint._signatures_match(entry[1]) else None
+        if isinstance(entry, list) and len(entry) == 2 and isinstance(entry[0], str) and entry[1] == signatures:
+            return entry[0]
+        return None
 
     def remember(self, key: str, value: str, signatures: dict[str, list[int]]) -> None:
         """Keep ``value`` under ``key`` with the files' ``signatures`` (:func:`signatures`)."""
@@ -45,9 +47,16 @@ class ReuseCache(FileDigestCache):
 def signatures(files: Iterable[Path]) -> dict[str, list[int]] | None:
     """``{file: stat signature}``; ``None`` when one is missing."""
     try:
-        return {str(f): fingerprint.stat_signature(os.stat(f)) for f in files}
+        return {str(f): stat_signature(os.stat(f)) for f in files}
     except OSError:
         return None
+
+
+def source_file(module: str) -> Path:
+    """The source file of ``module`` (one that :func:`crossbfm.pipeline.fingerprint.code_modules`
+    names), located by importlib's finders as an import would find it."""
+    spec = importlib.util.find_spec(module)
+    return Path(spec.origin).resolve()
 
 
 def code_fingerprint(module: str, ast_cache: AstCache, cache: FileDigestCache) -> str:
@@ -56,7 +65,7 @@ def code_fingerprint(module: str, ast_cache: AstCache, cache: FileDigestCache) -
 
     def compute() -> tuple[str, list[Path]]:
         digest = fingerprint.code_fingerprint(module, ast_cache)
-        files = [found[0] for name in fingerprint.code_modules(module) if (found := fingerprint._module_source(name))]
+        files = [source_file(name) for name in fingerprint.code_modules(module)]
         return digest, sorted({*files, *(f.parent for f in files)})
 
     # the key names where the module and crossbfm are: another checkout is other code
@@ -67,9 +76,9 @@ def code_fingerprint(module: str, ast_cache: AstCache, cache: FileDigestCache) -
 def checked_out(cache: ReuseCache, key: str, files: list[Path], check: Callable[[], list[str]]) -> list[str]:
     """``check()``'s problems, ``[]`` without calling it while ``files`` are as they were when it
     last found none (then remembered under ``key``)."""
-    if cache.unchanged(key, files) == _INTACT:
-        return []
     before = signatures(files)  # taken before the check: a write while it reads changes them
+    if before and cache.remembered(key, before) == _INTACT:
+        return []
     problems = check()
     if not problems and before is not None:
         cache.remember(key, _INTACT, before)
