@@ -259,6 +259,10 @@ def main() -> None:
     )
     if args.baseline is not None:
         print(f"before: {args.baseline}; after: {ROOT}")
+    print(
+        "start-up = `python -c pass`: the interpreter with site and the editable install's finder; "
+        "'import the CLI' is the entry point doing nothing on top of it (`import crossbfm.pipeline.cli`)"
+    )
     print(f"{'measure':<44}{'wall':>10}  {'CPU (beyond start-up)':<28}{'wall beyond, ratio':>30}  target")
     for name, wall, cpu, ratio, target in rows:
         print(f"{name:<44}{wall:>10}  {cpu:<28}{ratio:>30}  {target}")

@@ -14,10 +14,7 @@ command lines of :mod:`crossbfm.pipeline.cli_run`):
 
 from __future__ import annotations
 
-import difflib
 import sys
-import tempfile
-import traceback
 from collections.abc import Callable, Sequence
 from types import ModuleType
 from typing import Any
@@ -63,6 +60,8 @@ def _root_context(ctx: Any) -> Any:
 
 def usage_message(exc: Exception, exceptions: ModuleType) -> str:
     """One line naming what was wrong with the command line, with a did-you-mean where it applies."""
+    import difflib
+
     ctx = getattr(exc, "ctx", None)
     where = f"'{ctx.command_path}'" if ctx is not None else "the command"
     message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
@@ -94,6 +93,9 @@ def usage_message(exc: Exception, exceptions: ModuleType) -> str:
 
 
 def _save_traceback(exc: BaseException) -> str:
+    import tempfile  # here, as difflib above: a command that ends well imports neither
+    import traceback
+
     with tempfile.NamedTemporaryFile("w", prefix="crossbfm-crash-", suffix=".txt", delete=False) as f:
         f.write("".join(traceback.format_exception(exc)))
         return f.name
