@@ -45,6 +45,22 @@ measured here (the machine never went below load 4). Without a bytecode cache
 pydantic-core module compiled at each start; 3 rounds, load 10-11): +1.126 CPU s before, +0.981
 after (x0.88), at the target rather than under it.
 
+Then (issue 13 item 7's target): a plain ``run`` command line (only ``run``'s own options, in
+their plain forms) is read without typer (:mod:`crossbfm.pipeline.cli_run`), so a no-op run
+imports neither typer nor pydantic nor any feature package's commands; every other command line
+still goes through typer. Start-up as printed: ``python -c pass``; the entry point doing nothing
+(``import crossbfm.pipeline.cli``) now costs +0.01-0.02 CPU s on top of it (+0.32 before).
+Measured with ``--baseline`` (main before, 7 interleaved rounds, bytecode cached) on a default
+workspace built up to encoder with the embedded default reduced (``ingest.duration_s=120``,
+``label.fb_steps=50``, a 1-layer encoder of 1 epoch: 27 clips, 217 units, 226 outputs) and the toy
+graph of 513 units, at load average 9-10 on the 2 shared cores: no-op ``run --until encoder``
++0.891 CPU s beyond start-up before, +0.364 after (x0.46); toy +1.102 before, +0.552 after (x0.54;
+its test stages import numpy). Wall at that load is ~3x CPU (+2.71 s before, +1.11 s after).
+Without a bytecode cache (5 rounds, load 9-10): +0.959 before, +0.541 after (x0.60).
+What remains: the stage modules and their parameter dataclasses, the retarget stage's robot
+configs parsed per plan (both inside the stages' code fingerprints, so changing them re-keys
+every workspace), the engine's per-output check (~50 ms at that load) and the stdlib.
+
     python benchmarks/engine.py [--units 256] [--hash-mb 1024] [--workspace WS [--until STAGE]]
         [--baseline CHECKOUT] [--no-bytecode-cache] [--json FILE]
 """
