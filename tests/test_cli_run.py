@@ -124,4 +124,3 @@ def test_any_run_command_line_is_typers_or_goes_to_typer(monkeypatch_module, wor
 def monkeypatch_module():
     with pytest.MonkeyPatch.context() as patch:
         yield patch
-

@@ -28,7 +28,9 @@ def _option_types() -> dict[str, Any]:
             list[str] | None,
             typer.Option("--set", "-s", help="Override a parameter: stage.param=value (repeatable)."),
         ],
-        "Graph": Annotated[str | None, typer.Option("--graph", help="Extension stage graph, module:ATTR.", hidden=True)],
+        "Graph": Annotated[
+            str | None, typer.Option("--graph", help="Extension stage graph, module:ATTR.", hidden=True)
+        ],
         "Quiet": Annotated[bool, typer.Option("--quiet", "-q", help="Only errors.")],
         "Last": Annotated[
             bool,
