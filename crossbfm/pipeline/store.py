@@ -36,7 +36,6 @@ import fcntl
 import json
 import os
 import shutil
-import socket
 import time
 import uuid
 from collections.abc import Iterator, Mapping
@@ -311,7 +310,8 @@ class Store:
 
 
 def host_info() -> dict[str, Any]:
-    return {"host": socket.gethostname(), "pid": os.getpid()}
+    """This process: the host name (``socket.gethostname()``'s, without importing socket) and pid."""
+    return {"host": os.uname().nodename, "pid": os.getpid()}
 
 
 def utc_now() -> str:
