@@ -49,17 +49,18 @@ Then (issue 13 item 7's target): a plain ``run`` command line (only ``run``'s ow
 their plain forms) is read without typer (:mod:`crossbfm.pipeline.cli_run`), so a no-op run
 imports neither typer nor pydantic nor any feature package's commands; every other command line
 still goes through typer. Start-up as printed: ``python -c pass``; the entry point doing nothing
-(``import crossbfm.pipeline.cli``) now costs +0.01-0.02 CPU s on top of it (+0.32 before).
+(``import crossbfm.pipeline.cli``) now costs +0.01-0.02 CPU s on top of it (+0.27-0.42 before).
 Measured with ``--baseline`` (main before, 7 interleaved rounds, bytecode cached) on a default
 workspace built up to encoder with the embedded default reduced (``ingest.duration_s=120``,
 ``label.fb_steps=50``, a 1-layer encoder of 1 epoch: 27 clips, 217 units, 226 outputs) and the toy
-graph of 513 units, at load average 9-10 on the 2 shared cores: no-op ``run --until encoder``
-+0.891 CPU s beyond start-up before, +0.364 after (x0.46); toy +1.102 before, +0.552 after (x0.54;
-its test stages import numpy). Wall at that load is ~3x CPU (+2.71 s before, +1.11 s after).
-Without a bytecode cache (5 rounds, load 9-10): +0.959 before, +0.541 after (x0.60).
+graph of 513 units, at load average 7.9 on the 2 shared cores: no-op ``run --until encoder``
++0.796 CPU s beyond start-up before, +0.333 after (x0.42; whole process x0.47), wall +1.59 s
+before, +0.72 s after; toy +0.913 CPU s before, +0.449 after (its test stages import numpy), wall
++1.98 s before, +0.95 s after. Without a bytecode cache (5 rounds, load 9.7): +0.959 CPU s before,
++0.541 after.
 What remains: the stage modules and their parameter dataclasses, the retarget stage's robot
 configs parsed per plan (both inside the stages' code fingerprints, so changing them re-keys
-every workspace), the engine's per-output check (~50 ms at that load) and the stdlib.
+every workspace), the engine's per-output check (46-62 ms at that load) and the stdlib.
 
     python benchmarks/engine.py [--units 256] [--hash-mb 1024] [--workspace WS [--until STAGE]]
         [--baseline CHECKOUT] [--no-bytecode-cache] [--json FILE]
