@@ -112,9 +112,9 @@ class LinesStage(Stage):
 
 STAGES = (LinesStage,)
 """
-NOT_FOR_A_NO_OP_RUN = (*HEAVY_MODULES, "rich", "multiprocessing", "concurrent.futures")
-"""What a run with every stage cached must not import (pydantic it does: typer 0.29 converts
-every non-flag option's value through a pydantic TypeAdapter)."""
+NOT_FOR_A_NO_OP_RUN = (*HEAVY_MODULES, "rich", "multiprocessing", "concurrent.futures", "typer", "pydantic")
+"""What a run with every stage cached must not import: a plain ``run`` command line is read
+without typer (which would import pydantic to convert every non-flag option's value)."""
 
 
 def test_a_no_op_run_imports_no_numerical_library_nor_rich_nor_multiprocessing(tmp_path):
@@ -175,6 +175,17 @@ def test_a_code_fingerprint_is_reused_while_its_sources_and_their_folders_are_un
     (package / "unused.py").write_text("X = 1\n")  # a module added to the folder: recomputed, same code
     assert code_key() == edited and len(computed) == 3
     assert code_key() == edited and len(computed) == 3
+
+
+def test_a_code_fingerprint_is_guarded_by_the_file_of_every_module_it_covers():
+    """The files whose stat signatures keep a stage's code fingerprint are its modules' own
+    (``crossbfm/a/b.py`` or ``crossbfm/a/b/__init__.py``) in the checkout being planned."""
+    package_dir = Path(fingerprint.__file__).resolve().parents[1]
+    for stage in DEFAULT_STAGES:
+        for name in fingerprint.code_modules(stage.__module__):
+            parts = name.split(".")[1:]
+            module_file = package_dir.joinpath(*parts[:-1], f"{parts[-1]}.py") if parts else None
+            assert reuse.source_file(name) in {module_file, package_dir.joinpath(*parts, "__init__.py")}, name
 
 
 @pytest.mark.parametrize(
