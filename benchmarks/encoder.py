@@ -1,7 +1,7 @@
 """Encoder benchmark: training throughput, model FLOPs utilisation, streaming latency, paper budget, context.
 
     python benchmarks/encoder.py [--robots 3] [--steps 6] [--workspace WS [--epochs 20]] [--stream-workspace WS]
-        [--json FILE]
+        [--stream-only] [--baseline CHECKOUT] [--json FILE]
 
 * training throughput: optimisation steps of the paper's batch (22 windows x R robots x 64 frames,
   H = 256) on the synthetic corpus, reported as windows/s (window indices) and robot-windows/s;
@@ -9,14 +9,16 @@
   matmul, attention scores and mixing over the full window, backward = 2 x forward) against the
   machine's own measured fp32 matmul FLOP/s on the same device and threads, both timed with
   :func:`_common.clock_s` (CPU seconds of the process on the CPU, so rates are per CPU second);
-* streaming latency per frame on one CPU core (issue 18 target < 0.5 ms), one stream and R
-  streams at once, for the sliding rotary encoder (after) and the restarting absolute one (before),
-  each with the torch kernel and the fast one (``StreamingEncoder(fast=True)``, numpy), in one run
-  and alternating, timed in CPU time of the stepping thread (robust to other load on a shared
-  machine; numpy's OpenBLAS is held to this thread);
+* streaming latency per frame on one CPU core (issue 18 target < 0.5 ms where the fp32 torch step
+  took 1.1 ms: at most 0.45 x the torch step), one stream and R streams at once, for the sliding
+  rotary encoder (after) and the restarting absolute one (before), each with the torch kernel and
+  the fast one (``StreamingEncoder(fast=True)``, one compiled numba call) with fp32 and with int8
+  weights, in one run and alternating, timed in CPU time of the stepping thread (robust to other
+  load on a shared machine); with ``--baseline CHECKOUT`` (the code the issue was filed against)
+  also that checkout's streaming step, in a subprocess of the same run;
 * with ``--stream-workspace`` (a workspace built by ``pipeline run --until encoder``): its unified
-  encoder streamed over the validation clips with both kernels: alignment of each and the
-  per-frame cosine between them (the fast kernel's accuracy target: |alignment difference| <= 0.001);
+  encoder streamed over the validation clips with every kernel: alignment of each and the
+  per-frame cosine of each fast precision to torch (target: |alignment difference| <= 0.001);
 * with ``--workspace`` (a workspace built by ``pipeline run --until label`` on the embedded
   default): the unified encoder trained ``--epochs`` epochs (the stage's defaults otherwise) with
   absolute positions and restarting context (before) and with rotary positions and a sliding
@@ -28,13 +30,12 @@
 
 from __future__ import annotations
 
-import os
-
-os.environ["OPENBLAS_NUM_THREADS"] = "1"  # before numpy loads OpenBLAS: the fast stream on one core
-
 import argparse
 import dataclasses
+import json
 import math
+import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -87,22 +88,26 @@ def training_step_s(robots: int, steps: int, device: torch.device, model_config:
     return (clock_s(device) - start) / len(batches[1:])
 
 
-def streaming_ms(streams: int, positions: str = "rotary", frames: int = 512, rounds: int = 4) -> dict[str, dict]:
-    """Median and 90th-percentile CPU milliseconds per step on one thread, torch and fast kernels.
+STREAM_KERNELS = {"torch": {}, "fast fp32": {"fast": True, "weights": "fp32"}, "fast int8": {"fast": True}}
+"""The streaming kernels the benchmark compares: name -> :class:`StreamingEncoder` options."""
 
-    The two kernels step in alternating rounds of ``frames`` frames after a full cache, so a
-    change of load on the machine falls on both; ``ratio`` is fast / torch.
+
+def streaming_ms(streams: int, positions: str = "rotary", frames: int = 512, rounds: int = 4) -> dict[str, dict]:
+    """Median and 90th-percentile CPU milliseconds per step on one thread, for every kernel.
+
+    The kernels step in alternating rounds of ``frames`` frames after a full cache, so a change of
+    load on the machine falls on all; each fast kernel's ``ratio`` is its median / torch's.
     """
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     torch.manual_seed(0)
     model = CrossEmbodimentEncoder(EncoderConfig(positions=positions))
     x = np.random.default_rng(0).normal(size=(frames + 64, streams, 163)).astype(np.float32)
-    kernels = {"torch": False, "fast": True}
     encoders = {
-        name: StreamingEncoder(model, context_frames=64, streams=streams, fast=fast) for name, fast in kernels.items()
+        name: StreamingEncoder(model, context_frames=64, streams=streams, **options)
+        for name, options in STREAM_KERNELS.items()
     }
-    times: dict[str, list[float]] = {name: [] for name in kernels}
+    times: dict[str, list[float]] = {name: [] for name in encoders}
     for _ in range(rounds):
         for name, encoder in encoders.items():
             encoder.reset()
@@ -117,12 +122,48 @@ def streaming_ms(streams: int, positions: str = "rotary", frames: int = 512, rou
         name: {"ms": 1e3 * float(np.median(t)), "ms_p90": 1e3 * float(np.percentile(t, 90))}
         for name, t in times.items()
     }
-    out["ratio"] = out["fast"]["ms"] / out["torch"]["ms"]
+    for name in encoders:
+        out[name]["ratio"] = out[name]["ms"] / out["torch"]["ms"]
     return out
 
 
-def fast_stream_alignment(workspace: Path) -> dict[str, float]:
-    """The workspace's unified encoder streamed over its validation clips, torch vs fast kernel."""
+BASELINE_STEP = """
+import json, sys, time
+import numpy as np, torch
+from crossbfm.encoder import CrossEmbodimentEncoder, EncoderConfig, StreamingEncoder
+frames, rounds = int(sys.argv[1]), int(sys.argv[2])
+torch.set_num_threads(1)
+torch.manual_seed(0)
+encoder = StreamingEncoder(CrossEmbodimentEncoder(EncoderConfig()), context_frames=64)
+x = np.random.default_rng(0).normal(size=(frames + 64, 1, 163)).astype(np.float32)
+times = []
+for _ in range(rounds):
+    encoder.reset()
+    for frame in x[:64]:
+        encoder.step(frame)
+    for frame in x[64:]:
+        start = time.thread_time()
+        encoder.step(frame)
+        times.append(time.thread_time() - start)
+print(json.dumps({"ms": 1e3 * float(np.median(times)), "ms_p90": 1e3 * float(np.percentile(times, 90))}))
+"""
+"""The streaming step of another checkout (its default encoder, one stream, context 64), timed as
+:func:`streaming_ms` times it; only the API every version has."""
+
+
+def baseline_streaming_ms(checkout: Path, frames: int = 512, rounds: int = 2) -> dict[str, float]:
+    """CPU ms per step of ``checkout``'s own :class:`StreamingEncoder` (torch, one thread), in a subprocess."""
+    env = dict(os.environ, PYTHONPATH=str(checkout.resolve()), OMP_NUM_THREADS="1")
+    result = subprocess.run(
+        [sys.executable, "-c", BASELINE_STEP, str(frames), str(rounds)], env=env, capture_output=True, text=True
+    )
+    if result.returncode:
+        raise SystemExit(f"baseline checkout {checkout}: its streaming step failed:\n{result.stderr}")
+    return {"checkout": str(checkout), **json.loads(result.stdout.strip().splitlines()[-1])}
+
+
+def fast_stream_alignment(workspace: Path) -> dict:
+    """The workspace's unified encoder streamed over its validation clips by every kernel."""
     from crossbfm.encoder.checkpoint import load_encoder
     from crossbfm.pipeline.stage import StageContext
     from crossbfm.pipeline.store import Store
@@ -136,33 +177,36 @@ def fast_stream_alignment(workspace: Path) -> dict[str, float]:
     return stream_kernels_on_validation(model, corpus, robots, int(encoder_entry.params["context_frames"]))
 
 
-def stream_kernels_on_validation(model, corpus, robots: list[str], context_frames: int) -> dict[str, float]:
-    """Every validation clip streamed (all robots at once) by the torch and the fast kernel, one thread:
-    each one's alignment (mean cosine to z*), the per-frame cosine between them."""
+def stream_kernels_on_validation(model, corpus, robots: list[str], context_frames: int) -> dict[str, dict]:
+    """Every validation clip streamed (all robots at once) by every kernel, one thread: each one's
+    alignment (mean cosine to z*) and each fast kernel's per-frame cosine to the torch kernel."""
     from crossbfm.encoder.metrics import row_cosines
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    latents: dict[bool, list[np.ndarray]] = {False: [], True: []}
+    latents: dict[str, list[np.ndarray]] = {name: [] for name in STREAM_KERNELS}
     labels = []
     for clip in corpus.validation_clips:
         streams = np.stack([corpus.features[robot][clip] for robot in robots], axis=1)  # (T, robots, 163)
-        for fast in latents:
-            encoder = StreamingEncoder(model, context_frames=context_frames, streams=len(robots), fast=fast)
-            latents[fast].append(np.concatenate([encoder.step(frame) for frame in streams]))  # (T * robots, 256)
+        for name, options in STREAM_KERNELS.items():
+            encoder = StreamingEncoder(model, context_frames=context_frames, streams=len(robots), **options)
+            latents[name].append(np.concatenate([encoder.step(frame) for frame in streams]))  # (T * robots, 256)
         labels.append(np.repeat(corpus.labels[clip], len(robots), axis=0))
     torch.set_num_threads(threads)
-    reference, fast_latents, targets = (np.concatenate(v) for v in (latents[False], latents[True], labels))
-    between = row_cosines(fast_latents, reference)
-    return {
-        "frames": len(targets) // len(robots),
-        "robots": len(robots),
-        "alignment_torch": float(np.mean(row_cosines(reference, targets))),
-        "alignment_fast": float(np.mean(row_cosines(fast_latents, targets))),
-        "cosine_fast_torch_mean": float(np.mean(between)),
-        "cosine_fast_torch_min": float(np.min(between)),
-        "max_abs_difference": float(np.abs(fast_latents - reference).max()),
-    }
+    targets = np.concatenate(labels)
+    by_kernel = {name: np.concatenate(parts) for name, parts in latents.items()}
+    reference = by_kernel["torch"]
+    out: dict[str, dict] = {}
+    for name, kernel_latents in by_kernel.items():
+        between = row_cosines(kernel_latents, reference)
+        out[name] = {
+            "alignment": float(np.mean(row_cosines(kernel_latents, targets))),
+            "cosine_to_torch_mean": float(np.mean(between)),
+            "cosine_to_torch_min": float(np.min(between)),
+            "max_abs_difference": float(np.abs(kernel_latents - reference).max()),
+        }
+        out[name]["alignment_difference"] = out[name]["alignment"] - out["torch"]["alignment"]
+    return {"frames": len(targets) // len(robots), "robots": len(robots), "kernels": out}
 
 
 def latest_entries(store, stages: tuple[str, ...]) -> dict:
@@ -256,6 +300,9 @@ def main() -> None:
         "--stream-workspace", type=Path, default=None, help="workspace built until encoder: fast vs torch stream"
     )
     parser.add_argument("--stream-only", action="store_true", help="streaming figures only (no training steps)")
+    parser.add_argument(
+        "--baseline", type=Path, default=None, help="a checkout of the code before: its streaming step in the same run"
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 
@@ -285,7 +332,12 @@ def main() -> None:
             "paper_budget_steps": PAPER_EPOCHS * steps_per_epoch,
             "paper_budget_hours": paper_h,
         }
-        table.add_row("train windows/s (per CPU s on CPU)", f"{22 / step_s:.1f}", f"robot-windows/s {22 * args.robots / step_s:.1f}", "")
+        table.add_row(
+            "train windows/s (per CPU s on CPU)",
+            f"{22 / step_s:.1f}",
+            f"robot-windows/s {22 * args.robots / step_s:.1f}",
+            "",
+        )
         table.add_row(*mfu_row(achieved, peak))
         table.add_row("paper 400 epochs LAFAN1", f"{paper_h:.1f} h", f"{PAPER_EPOCHS * steps_per_epoch} steps", "")
     streams = {
@@ -294,6 +346,7 @@ def main() -> None:
         "stream_1_stream_absolute_restarting": streaming_ms(1, "absolute"),
     }
     figures |= streams
+    target = f"<= {STREAM_TARGET_RATIO:.2f} x torch ({STREAM_TARGET_MS} ms where fp32 took {ISSUE_FP32_MS} ms)"
     for stream, name in zip(
         streams.values(),
         (
@@ -303,23 +356,39 @@ def main() -> None:
         ),
         strict=True,
     ):
-        torch_ms, fast_ms = stream["torch"]["ms"], stream["fast"]["ms"]
-        table.add_row(
-            f"stream CPU ms/step, 1 core, {name}: torch | fast",
-            f"{torch_ms:.3f} | {fast_ms:.3f} (p90 {stream['torch']['ms_p90']:.3f} | {stream['fast']['ms_p90']:.3f})",
-            f"{STREAM_TARGET_MS} ms = {STREAM_TARGET_RATIO:.2f} x the fp32 {ISSUE_FP32_MS} ms",
-            f"fast / torch {stream['ratio']:.2f}",
-        )
+        for kernel, figure in stream.items():
+            table.add_row(
+                f"stream CPU ms/step, 1 core, {name}: {kernel}",
+                f"{figure['ms']:.3f} (p90 {figure['ms_p90']:.3f})",
+                target if kernel != "torch" else "",
+                f"/ torch {figure['ratio']:.2f}" if kernel != "torch" else "",
+            )
+    if args.baseline is not None:
+        figures["stream_1_stream_baseline"] = baseline = baseline_streaming_ms(args.baseline)
+        after = streams["stream_1_stream"]
+        for kernel, figure in after.items():
+            table.add_row(
+                f"1 stream vs the baseline's torch step ({baseline['ms']:.3f} ms): {kernel}",
+                f"{figure['ms']:.3f}",
+                f"<= {STREAM_TARGET_RATIO:.2f} x the baseline",
+                f"/ baseline {figure['ms'] / baseline['ms']:.2f}",
+            )
     Console().print(table)
     if args.stream_workspace is not None:
         figures["fast_stream_alignment"] = accuracy = fast_stream_alignment(args.stream_workspace)
-        Console().print(
-            f"fast vs torch stream, unified encoder, {accuracy['frames']} validation frames x {accuracy['robots']} robots: "
-            f"alignment {accuracy['alignment_torch']:.5f} (torch) vs {accuracy['alignment_fast']:.5f} (fast), "
-            f"difference {accuracy['alignment_fast'] - accuracy['alignment_torch']:+.2e} (target |d| <= 0.001); "
-            f"per-frame cosine fast to torch mean {accuracy['cosine_fast_torch_mean']:.7f}, "
-            f"min {accuracy['cosine_fast_torch_min']:.7f}; max |difference| {accuracy['max_abs_difference']:.2e}"
+        accuracy_table = figure_table(
+            f"streamed unified encoder, {accuracy['frames']} validation frames x {accuracy['robots']} robots",
+            ("kernel", "alignment", "- torch (target |d| <= 0.001)", "cosine to torch: mean | min", "max |difference|"),
         )
+        for kernel, figure in accuracy["kernels"].items():
+            accuracy_table.add_row(
+                kernel,
+                f"{figure['alignment']:.5f}",
+                f"{figure['alignment_difference']:+.2e}",
+                f"{figure['cosine_to_torch_mean']:.7f} | {figure['cosine_to_torch_min']:.7f}",
+                f"{figure['max_abs_difference']:.2e}",
+            )
+        Console().print(accuracy_table)
     if args.workspace is not None:
         figures["context"] = context_comparison(args.workspace, args.epochs)
         figures["context_epochs"] = args.epochs

@@ -81,27 +81,55 @@ def test_bidirectional_encoder_cannot_stream():
         StreamingEncoder(CrossEmbodimentEncoder(EncoderConfig(hidden=16, heads=2, causal=False)), context_frames=8)
 
 
+RING_FRAMES = 100
+"""Frames streamed at the deployed context of 64: past the ring (36 slides, or one restart)."""
+FAST_COSINE = {"fp32": 0.99999, "int8": 0.999}
+"""Lowest per-frame cosine of the fast kernel's latents to the torch kernel's, by weight precision."""
+
+
+@pytest.fixture(scope="module")
+def torch_streams(rotary, absolute) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Two streams of random frames and the torch kernel's latents of them, by positions."""
+    clips = np.random.default_rng(2).normal(size=(2, RING_FRAMES, 163)).astype(np.float32)
+    latents = {}
+    for positions, model in (("rotary", rotary), ("absolute", absolute)):
+        reference = StreamingEncoder(model, context_frames=64, streams=2)
+        latents[positions] = np.stack([reference.step(clips[:, t]) for t in range(RING_FRAMES)], axis=1)
+    return clips, latents
+
+
+@pytest.mark.parametrize("weights", ["fp32", "int8"])
 @pytest.mark.parametrize("positions", ["rotary", "absolute"])
-def test_fast_stream_matches_the_torch_stream_and_batch_and_repeats_byte_for_byte(positions, rotary, absolute):
+def test_fast_stream_follows_the_torch_stream_past_the_ring_and_repeats_byte_for_byte(
+    positions, weights, rotary, absolute, torch_streams
+):
     model = rotary if positions == "rotary" else absolute
-    frames = 40  # past the cache's length: 2 restarts or 24 slides at context 16
-    clips = np.random.default_rng(2).normal(size=(2, frames, 163)).astype(np.float32)
-    reference = StreamingEncoder(model, context_frames=16, streams=2)
-    fast = StreamingEncoder(model, context_frames=16, streams=2, fast=True)
-    expected = np.stack([reference.step(clips[:, t]) for t in range(frames)], axis=1)
-    online = np.stack([fast.step(clips[:, t]) for t in range(frames)], axis=1)
-    assert online.dtype == np.float32 and online.shape == (2, frames, 256)
+    clips, latents = torch_streams
+    expected = latents[positions]
+    fast = StreamingEncoder(model, context_frames=64, streams=2, fast=True, weights=weights)
+    online = np.stack([fast.step(clips[:, t]) for t in range(RING_FRAMES)], axis=1)
+    assert online.dtype == np.float32 and online.shape == (2, RING_FRAMES, 256)
     cosine = (online * expected).sum(-1) / (np.linalg.norm(online, axis=-1) * np.linalg.norm(expected, axis=-1))
-    assert cosine.min() >= 0.999
-    np.testing.assert_allclose(online, expected, atol=1e-4, rtol=0)
-    batch = encode_sequence(model, clips[1], context_frames=16)
-    np.testing.assert_allclose(online[1], batch, atol=2e-4, rtol=0)
-    fast.reset()  # the same frames again: byte-identical latents
-    again = np.stack([fast.step(torch.from_numpy(clips[:, t])) for t in range(frames)], axis=1)
-    assert again.tobytes() == online.tobytes()
+    assert cosine.min() >= FAST_COSINE[weights], (positions, weights, cosine.min(), cosine.argmin())
+    if weights == "fp32":
+        np.testing.assert_allclose(online, expected, atol=1e-4, rtol=0)
+        batch = encode_sequence(model, clips[1], context_frames=64)
+        np.testing.assert_allclose(online[1], batch, atol=2e-4, rtol=0)
+    else:  # the weights really are int8: off the fp32 latents by more than float32 rounding
+        assert np.abs(online - expected).max() > 1e-3
+    again = StreamingEncoder(model, context_frames=64, streams=2, fast=True, weights=weights)
+    repeated = np.stack([again.step(torch.from_numpy(clips[:, t])) for t in range(RING_FRAMES)], axis=1)
+    assert repeated.tobytes() == online.tobytes()
+    fast.reset()  # a new clip: the first frames come out as from a fresh stream
+    restarted = np.stack([fast.step(clips[:, t]) for t in range(3)], axis=1)
+    assert restarted.tobytes() == online[:, :3].tobytes()
 
 
-def test_fast_stream_needs_an_fp32_cpu_model():
-    model = CrossEmbodimentEncoder(EncoderConfig(hidden=16, heads=2)).double()
-    with pytest.raises(ValueError, match="fast=True needs an fp32 model on the CPU"):
-        StreamingEncoder(model, context_frames=8, fast=True)
+def test_fast_stream_needs_an_fp32_cpu_model_and_a_known_precision():
+    model = CrossEmbodimentEncoder(EncoderConfig(hidden=16, heads=2))
+    with pytest.raises(ValueError, match=r"fast=True needs an fp32 model on the CPU \(this one is torch.float64"):
+        StreamingEncoder(model.double(), context_frames=8, fast=True)
+    with pytest.raises(ValueError, match=r"weights='fp16' not in \('int8', 'fp32'\)"):
+        StreamingEncoder(model.float(), context_frames=8, fast=True, weights="fp16")
+    with pytest.raises(ValueError, match="it needs fast=True"):
+        StreamingEncoder(model, context_frames=8, weights="fp32")

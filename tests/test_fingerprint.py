@@ -16,7 +16,7 @@ from crossbfm.pipeline import fingerprint, reuse
 from crossbfm.pipeline.registry import DEFAULT_STAGES
 from crossbfm.robots import resolve
 
-HEAVY_MODULES = ("numpy", "torch", "mujoco", "scipy", "mcap", "google.protobuf", "mjlab")
+HEAVY_MODULES = ("numpy", "torch", "mujoco", "scipy", "mcap", "google.protobuf", "mjlab", "numba")
 
 
 def test_library_versions_from_folder_names_equal_the_installed_metadata():

@@ -18,7 +18,7 @@ costs one token through the trunk plus attention over at most ``context_frames``
 
 from __future__ import annotations
 
-import math
+from typing import Literal
 
 import numpy as np
 import torch
@@ -102,17 +102,24 @@ class StreamingEncoder:
 
     * ``fast=False``: torch, on the model's device and dtype; equal to :func:`encode_sequence`
       with the same ``context_frames`` on the same history.
-    * ``fast=True`` (CPU, fp32 models): the same step in numpy and OpenBLAS, within about 1e-5
-      of the torch kernel (float32 rounding: alignment equal to 1e-8 on the default workspace). At one token per step the work is 18 small matrix-vector products and
-      about 25 elementwise operators per layer, so the cost of calling an operator, not the
-      arithmetic, sets the latency: numpy's is a third of torch's. OpenBLAS may use several
-      threads; ``OPENBLAS_NUM_THREADS=1`` (set before numpy is imported) keeps it on one core.
+    * ``fast=True`` (CPU, fp32 models): the whole step as one compiled numba call on one core
+      (:mod:`crossbfm.encoder.fast_step`), with ``weights="int8"`` (default: per-output-row
+      scaled int8 weights, a quarter of fp32's bytes, per-frame cosine to the torch kernel
+      about 0.9999) or ``weights="fp32"`` (within about 1e-5 of the torch kernel, float32
+      rounding). Activations, the cache and the latents are float32 either way. The first
+      build on a machine compiles the kernel (seconds) into numba's on-disk cache.
 
     Only causal encoders can stream.
     """
 
     def __init__(
-        self, model: CrossEmbodimentEncoder, *, context_frames: int, streams: int = 1, fast: bool = False
+        self,
+        model: CrossEmbodimentEncoder,
+        *,
+        context_frames: int,
+        streams: int = 1,
+        fast: bool = False,
+        weights: Literal["int8", "fp32"] = "int8",
     ) -> None:
         if not model.config.causal:
             raise ValueError("a bidirectional encoder cannot stream; train with causal=True")
@@ -122,13 +129,19 @@ class StreamingEncoder:
             raise ValueError(
                 f"fast=True needs an fp32 model on the CPU (this one is {parameter.dtype} on {parameter.device})"
             )
+        if not fast and weights != "int8":
+            raise ValueError(f"weights={weights!r} selects the fast kernel's precision; it needs fast=True")
         self.model = model.eval()
         self.context_frames = context_frames
         self.streams = streams
         self.fast = fast
         layers = [_FoldedLayer(layer, model.config) for layer in model.layers]
-        kernel = _NumpyStep if fast else _TorchStep
-        self._kernel = kernel(model, layers, context_frames, streams)
+        if fast:
+            from crossbfm.encoder.fast_step import FastStep  # imports numba
+
+            self._kernel = FastStep(model, layers, context_frames, streams, weights)
+        else:
+            self._kernel = _TorchStep(model, layers, context_frames, streams)
         self._frequencies = rotary_frequencies(model.config.head_dim).numpy()  # float64 [rad / frame]
         self.frames_seen = 0
 
@@ -232,97 +245,3 @@ class _TorchStep:
             inner = F.gelu(F.linear(F.layer_norm(hidden, (width,), eps=eps), ff1_w, ff1_b))
             hidden += F.linear(inner, ff2_w, ff2_b)
         return model.readout(hidden).float().cpu().numpy()
-
-
-class _NumpyStep:
-    """The step in numpy (float32, CPU), with a ``(layers, streams, 2, heads, context_frames,
-    head_dim)`` key/value cache.
-
-    Matrices are stored transposed, ``(in, out)``, for ``x @ W``. Besides :class:`_FoldedLayer`'s
-    rearrangement, the final LayerNorm is folded into the head, and GELU is computed as
-    ``g(t) = t (1 + erf t)`` with ``t = u / sqrt(2)``: ``gelu(u) = g(t) / sqrt(2)``, the two
-    factors folded into the feed-forward matrices.
-    """
-
-    def __init__(
-        self, model: CrossEmbodimentEncoder, layers: list[_FoldedLayer], context_frames: int, streams: int
-    ) -> None:
-        from scipy.special import erf
-
-        cfg = model.config
-        self._erf, self._config = erf, cfg
-        root_half = math.sqrt(0.5)
-        self._layers = [
-            (
-                *_matrix(*f.qkv),
-                *_matrix(*f.out),
-                *_matrix(f.ff1[0] * root_half, f.ff1[1] * root_half),
-                *_matrix(f.ff2[0] * root_half, f.ff2[1]),
-                f.eps,
-            )
-            for f in layers
-        ]
-        self._input = _matrix(model.input_proj.weight.detach().double(), model.input_proj.bias.detach().double())
-        self._head = (*_matrix(*_fold_norm(model.output_norm, model.head)), model.output_norm.eps)
-        self._positions = None
-        if not cfg.slides:
-            self._positions = model.positional_encoding[:context_frames].numpy()
-        self._mean = np.full((cfg.hidden, 1), 1.0 / cfg.hidden, np.float32)  # x @ mean: the mean over channels
-        self._cache = np.zeros((cfg.layers, streams, 2, cfg.heads, context_frames, cfg.head_dim), np.float32)
-
-    def _normalise(self, x: np.ndarray, eps: float) -> np.ndarray:
-        """LayerNorm without affine over the last axis of ``(S, H)``."""
-        centred = x - x @ self._mean
-        spread = (centred * centred) @ self._mean
-        spread += eps
-        np.sqrt(spread, out=spread)
-        centred /= spread
-        return centred
-
-    def __call__(
-        self, frame: np.ndarray | torch.Tensor, slot: int, keys: int, rotation: np.ndarray | None
-    ) -> np.ndarray:
-        cfg, cache = self._config, self._cache
-        streams, heads, head_dim, width = cache.shape[1], cfg.heads, cfg.head_dim, cfg.hidden
-        frame = frame.numpy() if isinstance(frame, torch.Tensor) else frame
-        x = np.asarray(frame, np.float32).reshape(streams, -1)
-        hidden = x @ self._input[0]
-        hidden += self._input[1]
-        if rotation is None:
-            hidden += self._positions[slot]
-        for (qkv_w, qkv_b, out_w, out_b, ff1_w, ff1_b, ff2_w, ff2_b, eps), layer_cache in zip(
-            self._layers, cache, strict=True
-        ):
-            qkv = self._normalise(hidden, eps) @ qkv_w
-            qkv += qkv_b
-            if rotation is not None:  # queries and keys at once: their pairs are interleaved
-                pairs = qkv[:, : 2 * width].view(np.complex64).reshape(streams, 2 * heads, head_dim // 2)
-                pairs *= rotation
-            qkv = qkv.reshape(streams, 3, heads, head_dim)
-            layer_cache[:, :, :, slot] = qkv[:, 1:]
-            scores = qkv[:, 0, :, None] @ layer_cache[:, 0, :, :keys].swapaxes(-1, -2)  # (S, heads, 1, keys)
-            scores -= np.maximum.reduce(scores, axis=-1, keepdims=True)
-            np.exp(scores, out=scores)
-            scores /= np.add.reduce(scores, axis=-1, keepdims=True)
-            mixed = (scores @ layer_cache[:, 1, :, :keys]).reshape(streams, width) @ out_w
-            mixed += out_b
-            hidden += mixed
-            inner = self._normalise(hidden, eps) @ ff1_w
-            inner += ff1_b
-            gated = self._erf(inner)
-            gated += 1.0
-            gated *= inner
-            mixed = gated @ ff2_w
-            mixed += ff2_b
-            hidden += mixed
-        head_w, head_b, head_eps = self._head
-        latents = self._normalise(hidden, head_eps) @ head_w
-        latents += head_b
-        length = np.sqrt(np.add.reduce(latents * latents, axis=-1, keepdims=True))
-        latents *= cfg.radius / np.maximum(length, cfg.sphere_eps)
-        return latents
-
-
-def _matrix(weight: torch.Tensor, bias: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """A linear map as float32 numpy ``(W^T, b)``, ``W^T`` contiguous ``(in, out)``."""
-    return np.ascontiguousarray(weight.detach().T.float().numpy()), bias.detach().float().numpy()
