@@ -312,11 +312,11 @@ def main() -> None:
         "torch_threads": torch.get_num_threads(),
         "robots": args.robots,
     }
-    table = figure_table(
-        f"encoder (H=256, batch 22 windows x {args.robots} robots x 64 frames) on {device}",
-        ("measure", "value", "peer / target", "ratio"),
-    )
     if not args.stream_only:
+        table = figure_table(
+            f"encoder (H=256, batch 22 windows x {args.robots} robots x 64 frames) on {device}",
+            ("measure", "value", "peer / target", "ratio"),
+        )
         peak = matmul_flops_per_s(device)
         step_s = training_step_s(args.robots, args.steps, device)
         achieved = 3.0 * forward_flops_per_window(EncoderConfig(), 64) * 22 * args.robots / step_s
@@ -340,40 +340,40 @@ def main() -> None:
         )
         table.add_row(*mfu_row(achieved, peak))
         table.add_row("paper 400 epochs LAFAN1", f"{paper_h:.1f} h", f"{PAPER_EPOCHS * steps_per_epoch} steps", "")
+        Console().print(table)
     streams = {
         "stream_1_stream": streaming_ms(1),
         f"stream_{args.robots}_streams": streaming_ms(args.robots),
         "stream_1_stream_absolute_restarting": streaming_ms(1, "absolute"),
     }
     figures |= streams
-    target = f"<= {STREAM_TARGET_RATIO:.2f} x torch ({STREAM_TARGET_MS} ms where fp32 took {ISSUE_FP32_MS} ms)"
+    baseline = baseline_streaming_ms(args.baseline) if args.baseline is not None else None
+    figures["stream_1_stream_baseline"] = baseline
+    stream_table = figure_table(
+        f"streaming, CPU ms/step on 1 core (target <= {STREAM_TARGET_RATIO:.2f} x the fp32 torch step: "
+        f"{STREAM_TARGET_MS} ms where it took {ISSUE_FP32_MS} ms)",
+        ("context, streams", "kernel", "ms/step (p90)", "/ torch", "/ baseline torch"),
+    )
     for stream, name in zip(
         streams.values(),
-        (
-            "1 stream, rotary sliding",
-            f"{args.robots} streams (per step), rotary sliding",
-            "1 stream, absolute restarting",
-        ),
+        ("rotary sliding, 1", f"rotary sliding, {args.robots} (per step)", "absolute restarting, 1"),
         strict=True,
     ):
         for kernel, figure in stream.items():
-            table.add_row(
-                f"stream CPU ms/step, 1 core, {name}: {kernel}",
-                f"{figure['ms']:.3f} (p90 {figure['ms_p90']:.3f})",
-                target if kernel != "torch" else "",
-                f"/ torch {figure['ratio']:.2f}" if kernel != "torch" else "",
+            stream_table.add_row(
+                name,
+                kernel,
+                f"{figure['ms']:.3f} ({figure['ms_p90']:.3f})",
+                f"{figure['ratio']:.2f}",
+                f"{figure['ms'] / baseline['ms']:.2f}" if baseline is not None and name.endswith(", 1") else "",
             )
-    if args.baseline is not None:
-        figures["stream_1_stream_baseline"] = baseline = baseline_streaming_ms(args.baseline)
-        after = streams["stream_1_stream"]
-        for kernel, figure in after.items():
-            table.add_row(
-                f"1 stream vs the baseline's torch step ({baseline['ms']:.3f} ms): {kernel}",
-                f"{figure['ms']:.3f}",
-                f"<= {STREAM_TARGET_RATIO:.2f} x the baseline",
-                f"/ baseline {figure['ms'] / baseline['ms']:.2f}",
-            )
-    Console().print(table)
+    if baseline is not None:
+        stream_table.add_row(
+            "absolute restarting, 1",
+            f"baseline torch ({args.baseline})",
+            f"{baseline['ms']:.3f} ({baseline['ms_p90']:.3f})",
+        )
+    Console().print(stream_table)
     if args.stream_workspace is not None:
         figures["fast_stream_alignment"] = accuracy = fast_stream_alignment(args.stream_workspace)
         accuracy_table = figure_table(

@@ -21,16 +21,17 @@ weight precision.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, get_args
 
 import numba
 import numpy as np
 import torch
 
 from crossbfm.encoder.model import CrossEmbodimentEncoder
+from crossbfm.encoder.streaming import _fold_norm, _FoldedLayer  # no cycle: streaming imports this module lazily
 
 WeightPrecision = Literal["int8", "fp32"]
-WEIGHT_PRECISIONS: tuple[str, ...] = ("int8", "fp32")
+WEIGHT_PRECISIONS: tuple[str, ...] = get_args(WeightPrecision)
 INT8_LEVELS = 127
 """Largest magnitude of a symmetric int8 weight."""
 
@@ -64,16 +65,20 @@ class FastStep:
     """The streaming step as one compiled call, with a ``(layers, 2, streams, heads,
     context_frames, head_dim)`` float32 key/value cache (CPU, fp32 or int8 weights).
 
-    Takes the layers as :class:`crossbfm.encoder.streaming._FoldedLayer` gives them (LayerNorm
-    affine folded into the next map, query scale folded, rotary pairs interleaved); the final
-    LayerNorm is folded into the head the same way.
+    Takes the layers as :class:`_FoldedLayer` gives them (LayerNorm affine folded into the next
+    map, query scale folded, rotary pairs interleaved); the final LayerNorm is folded into the
+    head the same way. Numba compiles for this machine's CPU: reruns on one machine are
+    byte-identical, another CPU may round differently.
     """
 
     def __init__(
-        self, model: CrossEmbodimentEncoder, layers: list, context_frames: int, streams: int, precision: WeightPrecision
+        self,
+        model: CrossEmbodimentEncoder,
+        layers: list[_FoldedLayer],
+        context_frames: int,
+        streams: int,
+        precision: WeightPrecision,
     ) -> None:
-        from crossbfm.encoder.streaming import _fold_norm
-
         if precision not in WEIGHT_PRECISIONS:
             raise ValueError(f"fast kernel weights={precision!r} not in {WEIGHT_PRECISIONS}")
         cfg = model.config
