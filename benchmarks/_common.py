@@ -28,6 +28,28 @@ def clock_s(device) -> float:
     return time.process_time()
 
 
+def step_ms(encoders: Mapping[str, Any], frames, warm_frames: int, rounds: int) -> dict[str, dict[str, float]]:
+    """Median and 90th-percentile CPU milliseconds (of the calling thread) per ``step`` of each
+    streaming encoder over ``frames``: in alternating rounds, each encoder is reset, steps
+    ``warm_frames`` untimed (a full cache), then the rest timed, so a change of load falls on all."""
+    import numpy as np
+
+    times: dict[str, list[float]] = {name: [] for name in encoders}
+    for _ in range(rounds):
+        for name, encoder in encoders.items():
+            encoder.reset()
+            for frame in frames[:warm_frames]:
+                encoder.step(frame)
+            for frame in frames[warm_frames:]:
+                start = time.thread_time()
+                encoder.step(frame)
+                times[name].append(time.thread_time() - start)
+    return {
+        name: {"ms": 1e3 * float(np.median(t)), "ms_p90": 1e3 * float(np.percentile(t, 90))}
+        for name, t in times.items()
+    }
+
+
 def matmul_flops_per_s(device, size: int = 2048, repeats: int = 8) -> float:
     """fp32 FLOP/s of ``size`` x ``size`` matmuls on ``device`` with torch's current threads (per
     CPU second on the CPU): the peak the benchmarks' model-FLOPs utilisation (MFU) is measured against."""

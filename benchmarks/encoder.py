@@ -51,7 +51,7 @@ from crossbfm.encoder.synthetic import synthetic_corpus
 from crossbfm.encoder.train import TrainConfig, resolve_device, train_epoch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import clock_s, figure_table, matmul_flops_per_s, mfu_row, write_figures  # noqa: E402
+from _common import clock_s, figure_table, matmul_flops_per_s, mfu_row, step_ms, write_figures  # noqa: E402
 
 LAFAN_FRAMES = 496_672
 PAPER_EPOCHS = 400
@@ -107,55 +107,38 @@ def streaming_ms(streams: int, positions: str = "rotary", frames: int = 512, rou
         name: StreamingEncoder(model, context_frames=64, streams=streams, **options)
         for name, options in STREAM_KERNELS.items()
     }
-    times: dict[str, list[float]] = {name: [] for name in encoders}
-    for _ in range(rounds):
-        for name, encoder in encoders.items():
-            encoder.reset()
-            for frame in x[:64]:
-                encoder.step(frame)
-            for frame in x[64:]:
-                start = time.thread_time()
-                encoder.step(frame)
-                times[name].append(time.thread_time() - start)
+    out = step_ms(encoders, x, 64, rounds)
     torch.set_num_threads(threads)
-    out = {
-        name: {"ms": 1e3 * float(np.median(t)), "ms_p90": 1e3 * float(np.percentile(t, 90))}
-        for name, t in times.items()
-    }
     for name in encoders:
         out[name]["ratio"] = out[name]["ms"] / out["torch"]["ms"]
     return out
 
 
 BASELINE_STEP = """
-import json, sys, time
+import json, sys
 import numpy as np, torch
 from crossbfm.encoder import CrossEmbodimentEncoder, EncoderConfig, StreamingEncoder
 frames, rounds = int(sys.argv[1]), int(sys.argv[2])
+sys.path.insert(0, sys.argv[3])
+from _common import step_ms
 torch.set_num_threads(1)
 torch.manual_seed(0)
 encoder = StreamingEncoder(CrossEmbodimentEncoder(EncoderConfig()), context_frames=64)
 x = np.random.default_rng(0).normal(size=(frames + 64, 1, 163)).astype(np.float32)
-times = []
-for _ in range(rounds):
-    encoder.reset()
-    for frame in x[:64]:
-        encoder.step(frame)
-    for frame in x[64:]:
-        start = time.thread_time()
-        encoder.step(frame)
-        times.append(time.thread_time() - start)
-print(json.dumps({"ms": 1e3 * float(np.median(times)), "ms_p90": 1e3 * float(np.percentile(times, 90))}))
+print(json.dumps(step_ms({"baseline": encoder}, x, 64, rounds)["baseline"]))
 """
 """The streaming step of another checkout (its default encoder, one stream, context 64), timed as
-:func:`streaming_ms` times it; only the API every version has."""
+:func:`streaming_ms` times it (:func:`_common.step_ms`); only the API every version has."""
 
 
 def baseline_streaming_ms(checkout: Path, frames: int = 512, rounds: int = 2) -> dict[str, float]:
     """CPU ms per step of ``checkout``'s own :class:`StreamingEncoder` (torch, one thread), in a subprocess."""
     env = dict(os.environ, PYTHONPATH=str(checkout.resolve()), OMP_NUM_THREADS="1")
     result = subprocess.run(
-        [sys.executable, "-c", BASELINE_STEP, str(frames), str(rounds)], env=env, capture_output=True, text=True
+        [sys.executable, "-c", BASELINE_STEP, str(frames), str(rounds), str(Path(__file__).resolve().parent)],
+        env=env,
+        capture_output=True,
+        text=True,
     )
     if result.returncode:
         raise SystemExit(f"baseline checkout {checkout}: its streaming step failed:\n{result.stderr}")
