@@ -104,10 +104,11 @@ class StreamingEncoder:
       with the same ``context_frames`` on the same history.
     * ``fast=True`` (CPU, fp32 models): the whole step as one compiled numba call on one core
       (:mod:`crossbfm.encoder.fast_step`), with ``weights="int8"`` (default: per-output-row
-      scaled int8 weights, a quarter of fp32's bytes, per-frame cosine to the torch kernel
-      about 0.9999) or ``weights="fp32"`` (within about 1e-5 of the torch kernel, float32
-      rounding). Activations, the cache and the latents are float32 either way. The first
-      build on a machine compiles the kernel (seconds) into numba's on-disk cache.
+      scaled int8 weights, a quarter of fp32's bytes; per-frame cosine to the torch kernel
+      about 0.9999, alignment within 1e-4 on the default workspace) or ``weights="fp32"``
+      (within about 1e-5 of the torch kernel, float32 rounding). Activations, the cache and the
+      latents are float32 either way. The first build on a machine compiles the kernel
+      (seconds) into numba's on-disk cache.
 
     Only causal encoders can stream.
     """
