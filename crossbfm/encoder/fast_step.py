@@ -67,8 +67,13 @@ class FastStep:
 
     Takes the layers as :class:`_FoldedLayer` gives them (LayerNorm affine folded into the next
     map, query scale folded, rotary pairs interleaved); the final LayerNorm is folded into the
-    head the same way. Numba compiles for this machine's CPU: reruns on one machine are
-    byte-identical, another CPU may round differently.
+    head the same way.
+
+    Determinism: one compiled build gives byte-identical latents for the same frames (in a
+    process, and in every process that loads it from numba's cache). The sums are vectorised
+    (``reassoc``), and the code that the process compiling the kernel runs (numba's JIT) and
+    the code it caches round them differently: that first process's latents differ from later
+    ones by up to about 1e-6 (on ``|z| = 16``, measured); another CPU may round differently too.
     """
 
     def __init__(

@@ -98,7 +98,8 @@ class StreamingEncoder:
     """Feed canonical frames one at a time (for ``streams`` robots at once), get ``z_t`` each step.
 
     Two kernels run the same rearranged layers (:class:`_FoldedLayer`), both deterministic (the
-    same frames give byte-identical latents):
+    same frames give byte-identical latents; for the fast kernel, per compiled build: see
+    :class:`crossbfm.encoder.fast_step.FastStep`):
 
     * ``fast=False``: torch, on the model's device and dtype; equal to :func:`encode_sequence`
       with the same ``context_frames`` on the same history.
