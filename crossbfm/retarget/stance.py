@@ -159,14 +159,58 @@ def swing_lift_m(foot_contact: np.ndarray, lift_m: float, ramp_frames: int) -> n
     return lift
 
 
-def _yaw_rad(rot: np.ndarray, forward_b: np.ndarray) -> float:
+def _yaw_rad(rot: np.ndarray, forward_b: np.ndarray) -> np.ndarray:
+    """``(T,)`` heading [rad] of the body axis ``forward_b`` under rotations ``rot`` ``(T, 3, 3)``."""
     forward_w = rot @ forward_b
-    return float(np.arctan2(forward_w[1], forward_w[0]))
+    return np.arctan2(forward_w[:, 1], forward_w[:, 0])
 
 
-def _rot_z(angle_rad: float) -> np.ndarray:
+def _rot_z(angle_rad: np.ndarray) -> np.ndarray:
+    """``(T, 3, 3)`` rotations about the world z axis by ``angle_rad`` ``(T,)``."""
     c, s = np.cos(angle_rad), np.sin(angle_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    rot = np.zeros((len(angle_rad), 3, 3))
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1.0
+    return rot
+
+
+def contact_runs(contact: np.ndarray) -> np.ndarray:
+    """``(R, 2)`` first frame and one past the last frame of each run of ``True`` in ``contact`` ``(T,)``."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[False], contact, [False]]).astype(np.int8)))
+    return edges.reshape(-1, 2)
+
+
+def _stance_corrections(
+    pos_w: np.ndarray, rot_w: np.ndarray, contact: np.ndarray, contact_b: np.ndarray, forward_b: np.ndarray,
+    turn: bool, release_frames: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Yaw ``(T,)`` [rad] and horizontal ``(T, 2)`` [m] corrections of one foot's targets
+    ``pos_w`` ``(T, 3)`` / ``rot_w`` ``(T, 3, 3)``, one contact run at a time.
+
+    A run's anchor (yaw and contact point xy) is its touchdown frame's target corrected by the
+    previous frame's correction; inside the run the correction holds the anchor; after it the run's
+    last correction fades linearly to zero over ``release_frames``.
+    """
+    num_frames = len(pos_w)
+    yaw_fix, xy_fix = np.zeros(num_frames), np.zeros((num_frames, 2))
+    yaw = _yaw_rad(rot_w, forward_b)
+    fade = np.maximum(0.0, 1.0 - np.arange(1, num_frames + 1) / release_frames)  # share left, by frames since lift-off
+    runs = contact_runs(contact)
+    next_starts = np.append(runs[1:, 0], num_frames)
+    for (start, stop), next_start in zip(runs, next_starts, strict=True):
+        before_yaw = yaw_fix[start - 1 : start] if start > 0 else np.zeros(1)  # the previous frame's correction
+        before_xy = xy_fix[start - 1] if start > 0 else np.zeros(2)
+        touchdown = slice(start, start + 1)
+        turned = _rot_z(before_yaw) @ rot_w[touchdown] if turn else rot_w[touchdown]
+        anchor_yaw = yaw[start] + before_yaw[0]
+        anchor_xy = pos_w[start, :2] + before_xy + (turned @ contact_b)[0, :2]
+        run = slice(start, stop)
+        yaw_fix[run] = np.angle(np.exp(1j * (anchor_yaw - yaw[run]))) if turn else before_yaw[0]
+        turned = _rot_z(yaw_fix[run]) @ rot_w[run] if turn else rot_w[run]
+        xy_fix[run] = anchor_xy - pos_w[run, :2] - (turned @ contact_b)[:, :2]
+        share = fade[: next_start - stop]
+        yaw_fix[stop:next_start] = yaw_fix[stop - 1] * share
+        xy_fix[stop:next_start] = xy_fix[stop - 1] * share[:, None]
+    return yaw_fix, xy_fix
 
 
 def lock_stance_feet(
@@ -194,27 +238,10 @@ def lock_stance_feet(
         contact_b = sole_front_point_b(robot, body) - robot.ik_offsets_m[k]  # from the IK point, body frame
         forward_b = data.xmat[body].reshape(3, 3).T @ np.array([1.0, 0.0, 0.0])  # the standing robot faces +x
         turn = pairs[k].orientation_weight > 0
-        yaw_fix, xy_fix = 0.0, np.zeros(2)  # the correction applied on the current frame
-        anchor = None  # (yaw [rad], contact point xy [m]) held since touchdown
-        faded_from, since_lift_off = (0.0, np.zeros(2)), release_frames
-        for t in range(len(pos_w)):
-            rot, pos = rot_w[t, k], pos_w[t, k]
-            yaw = _yaw_rad(rot, forward_b)
-            if foot_contact[t, side]:
-                if anchor is None:  # touchdown: hold the corrected target of this frame
-                    turned = _rot_z(yaw_fix) @ rot if turn else rot
-                    anchor = (yaw + yaw_fix, pos[:2] + xy_fix + (turned @ contact_b)[:2])
-                if turn:
-                    yaw_fix = float(np.angle(np.exp(1j * (anchor[0] - yaw))))
-                turned = _rot_z(yaw_fix) @ rot if turn else rot
-                xy_fix = anchor[1] - pos[:2] - (turned @ contact_b)[:2]
-            else:
-                if anchor is not None:  # lift-off: fade the last correction out
-                    anchor, faded_from, since_lift_off = None, (yaw_fix, xy_fix.copy()), 0
-                since_lift_off += 1
-                remaining = max(0.0, 1.0 - since_lift_off / release_frames)
-                yaw_fix, xy_fix = faded_from[0] * remaining, faded_from[1] * remaining
-            if turn:
-                rot_w[t, k] = _rot_z(yaw_fix) @ rot
-            pos_w[t, k, :2] = pos[:2] + xy_fix
+        yaw_fix, xy_fix = _stance_corrections(
+            pos_w[:, k], rot_w[:, k], foot_contact[:, side], contact_b, forward_b, turn, release_frames
+        )
+        if turn:
+            rot_w[:, k] = _rot_z(yaw_fix) @ rot_w[:, k]
+        pos_w[:, k, :2] += xy_fix
     return pos_w, rot_w
