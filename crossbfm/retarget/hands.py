@@ -20,6 +20,7 @@ import numpy as np
 
 from crossbfm.datasets.human import HumanMotion
 from crossbfm.errors import ConfigError
+from crossbfm.retarget.robot_poses import PoseFrames, pose_frames, standing_frames
 from crossbfm.robots.model import RobotModel
 from crossbfm.rotations import matrix_to_rotvec, quat_to_matrix
 
@@ -65,7 +66,7 @@ def _robot_arm(robot: RobotModel, side: str) -> tuple[int, int, int] | None:
     return (shoulder, fore, hand) if body == fore_body and wrist_joints > 0 else None
 
 
-def _robot_forearm_basis(robot: RobotModel, data, shoulder: int, fore: int, hand: int) -> np.ndarray:
+def _robot_forearm_basis(robot: RobotModel, data: PoseFrames, shoulder: int, fore: int, hand: int) -> np.ndarray:
     """Bone and elbow-hinge basis in the robot forearm body's frame (``data`` at the standing pose)."""
     import mujoco
 
@@ -93,11 +94,7 @@ def _robot_forearm_basis(robot: RobotModel, data, shoulder: int, fore: int, hand
 def hand_rotation_targets_w(human: HumanMotion, robot: RobotModel) -> dict[int, np.ndarray]:
     """``{pair index: (T, 3, 3)}`` world orientation targets of the robot's hand bodies (robots
     with wrist joints, pairs with an orientation weight)."""
-    import mujoco
-
-    data = mujoco.MjData(robot.model)
-    data.qpos[:] = robot.standing_qpos
-    mujoco.mj_kinematics(robot.model, data)
+    data = standing_frames(robot)
     humans = [p.human for p in robot.config.ik_pairs]
     out = {}
     for side in ("Left", "Right"):
@@ -123,16 +120,13 @@ def human_hand_rotation(human: HumanMotion, name: str) -> np.ndarray:
 
 def _hand_in_forearm_at_zero_wrist(robot: RobotModel, fore: int, hand: int) -> np.ndarray:
     """``(3, 3)`` orientation of the hand body in the forearm body's frame with the wrist joints at 0."""
-    import mujoco
-
     model = robot.model
-    data = mujoco.MjData(model)
-    data.qpos[:] = robot.standing_qpos
+    qpos = robot.standing_qpos.copy()
     fore_body, body = int(robot.ik_body_ids[fore]), int(robot.ik_body_ids[hand])
     while body != fore_body:
         for j in range(model.body_jntadr[body], model.body_jntadr[body] + model.body_jntnum[body]):
-            data.qpos[model.jnt_qposadr[j]] = 0.0
+            qpos[model.jnt_qposadr[j]] = 0.0
         body = int(model.body_parentid[body])
-    mujoco.mj_kinematics(model, data)
+    data = pose_frames(robot, qpos)
     fore_rot = data.xmat[fore_body].reshape(3, 3)
     return fore_rot.T @ data.xmat[robot.ik_body_ids[hand]].reshape(3, 3)

@@ -66,12 +66,15 @@ def clip_poses(robot: RobotModel, qpos: np.ndarray, *, self_contacts: bool = Tru
     geom_xpos = np.empty((num_frames, model.ngeom, 3))
     geom_xmat = np.empty((num_frames, model.ngeom, 9))
     contacts = np.zeros(num_frames, dtype=np.int64) if self_contacts else None
+    # views of data's buffers, taken once: each attribute read builds a new array object
+    data_qpos, data_xpos, data_xmat, data_geom_xpos, data_geom_xmat = data.qpos, data.xpos, data.xmat, data.geom_xpos, data.geom_xmat
+    kinematics, collision = mujoco.mj_kinematics, mujoco.mj_collision
     with bounding_volume_marks_off(model):
         for t in range(num_frames):
-            data.qpos[:] = qpos[t]
-            mujoco.mj_kinematics(model, data)
-            body_xpos[t], body_xmat[t], geom_xpos[t], geom_xmat[t] = data.xpos, data.xmat, data.geom_xpos, data.geom_xmat
+            data_qpos[:] = qpos[t]
+            kinematics(model, data)
+            body_xpos[t], body_xmat[t], geom_xpos[t], geom_xmat[t] = data_xpos, data_xmat, data_geom_xpos, data_geom_xmat
             if self_contacts:
-                mujoco.mj_collision(model, data)
+                collision(model, data)
                 contacts[t] = data.ncon
     return ClipPoses(body_xpos, body_xmat, geom_xpos, geom_xmat, contacts)

@@ -16,7 +16,7 @@ from crossbfm.retarget.metrics import quality_metrics
 from crossbfm.retarget.poses import clip_poses
 from crossbfm.retarget.requirements import check_retargetable
 from crossbfm.retarget.slip import human_toe_slip_m_s, robot_foot_slip_m_s
-from crossbfm.retarget.targets import KEY_BODY_HUMAN, TargetSettings, build_ik_targets, scaled_joint_positions_w
+from crossbfm.retarget.targets import KEY_BODY_HUMAN, TargetSettings, build_ik_targets
 from crossbfm.robots.model import RobotModel
 
 BACKENDS = ("mink", "placo")
@@ -97,7 +97,7 @@ def retarget_clip(
             qpos[t], iterations[t] = solver.solve(targets.pos_w[t], targets.rot_w[t])
         except CrossBFMError as exc:
             raise InputError(f"{where}: IK failed at frame {human.start_frame + t}: {exc}") from exc
-        if not np.all(np.isfinite(qpos[t])):
+        if not np.isfinite(qpos[t]).all():
             raise InputError(f"{where}: IK diverged (non-finite qpos) at frame {human.start_frame + t}")
     ik_seconds, ik_cpu_seconds = time.perf_counter() - ik_started, time.process_time() - ik_cpu_started
 
@@ -108,7 +108,7 @@ def retarget_clip(
     key_pos[:, present] = poses.points_w(robot.key_body_ids[present], robot.key_offsets_m[present])
     lowest_before = robot.collision.lowest_point_z(poses.geom_xpos, poses.geom_xmat)
     shift = ground_heights_m(human_ground, targets.scales.leg, ground) - lowest_before
-    key_target = scaled_joint_positions_w(human, targets.scales)[:, [human.skeleton.index(n) for n in KEY_BODY_HUMAN]]
+    key_target = targets.scaled_joint_pos_w[:, [human.skeleton.index(n) for n in KEY_BODY_HUMAN]]
     metrics = quality_metrics(
         key_pos_w=key_pos,
         key_target_w=key_target,

@@ -33,6 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from crossbfm.errors import ConfigError
+from crossbfm.retarget.robot_poses import PoseFrames, standing_frames
 from crossbfm.retarget.slip import lowest_local_points
 from crossbfm.robots.model import RobotModel
 
@@ -45,11 +46,7 @@ _SOLE_FRONT_DIRECTIONS_W = np.array([[0.5, 0.1, -1.0], [0.5, -0.1, -1.0]])
 def sole_front_point_b(robot: RobotModel, body: int) -> np.ndarray:
     """``(3,)`` front-centre point of ``body``'s sole in the body frame (standing pose): the mean of
     the collision geometry's extreme points towards front-left-down and front-right-down."""
-    import mujoco
-
-    data = mujoco.MjData(robot.model)
-    data.qpos[:] = robot.standing_qpos
-    mujoco.mj_kinematics(robot.model, data)
+    data = standing_frames(robot)
     geometry = robot.collision
     points = []
     for direction in _SOLE_FRONT_DIRECTIONS_W / np.linalg.norm(_SOLE_FRONT_DIRECTIONS_W, axis=1, keepdims=True):
@@ -80,7 +77,7 @@ def _no_foot_geometry(robot: RobotModel, body: int) -> ConfigError:
     )
 
 
-def _foot_geometry_b(robot: RobotModel, data, body: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
+def _foot_geometry_b(robot: RobotModel, data: PoseFrames, body: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """``(collision index, geom position (3,), geom rotation (3, 3))`` of ``body``'s geoms in its frame."""
     rot_b = data.xmat[body].reshape(3, 3)
     geometry = robot.collision
@@ -110,13 +107,9 @@ def follow_foot_clearance(
 ) -> np.ndarray:
     """Foot target heights moved so the foot's lowest point is ``clearance_m`` ``(T, 2)`` above the
     target floor; returns new ``pos_w`` ``(T, K, 3)``."""
-    import mujoco
-
     pos_w = pos_w.copy()
     humans = [p.human for p in robot.config.ik_pairs]
-    data = mujoco.MjData(robot.model)
-    data.qpos[:] = robot.standing_qpos
-    mujoco.mj_kinematics(robot.model, data)
+    data = standing_frames(robot)
     feet = [(side, humans.index(name)) for side, name in enumerate(FOOT_PAIRS) if name in humans]
     offsets = {}
     for side, k in feet:
@@ -222,14 +215,10 @@ def lock_stance_feet(
         foot_contact: ``(T, 2)`` left/right human foot in contact.
         release_frames: Frames over which the correction fades after lift-off (>= 1).
     """
-    import mujoco
-
     pos_w, rot_w = pos_w.copy(), rot_w.copy()
     pairs = robot.config.ik_pairs
     humans = [p.human for p in pairs]
-    data = mujoco.MjData(robot.model)
-    data.qpos[:] = robot.standing_qpos
-    mujoco.mj_kinematics(robot.model, data)
+    data = standing_frames(robot)
     for side, name in enumerate(FOOT_PAIRS):
         if name not in humans:
             continue

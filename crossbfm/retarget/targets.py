@@ -37,6 +37,7 @@ import numpy as np
 
 from crossbfm.datasets.human import HumanMotion
 from crossbfm.retarget.ground import HumanGround
+from crossbfm.retarget.robot_poses import pose_frames, standing_frames
 from crossbfm.robots.model import RobotModel
 
 THIGH_BONES = ("LeftLeg", "RightLeg")
@@ -118,11 +119,14 @@ class IKTargets:
         pos_w: ``(T, K, 3)`` target positions [m].
         rot_w: ``(T, K, 3, 3)`` target orientations (identity where the pair has no orientation).
         scales: The length ratios used.
+        scaled_joint_pos_w: ``(T, J, 3)`` the human joints rescaled with ``scales``
+            (:func:`scaled_joint_positions_w`, before the foot adjustments) [m].
     """
 
     pos_w: np.ndarray
     rot_w: np.ndarray
     scales: BodyScales
+    scaled_joint_pos_w: np.ndarray
 
 
 def _chain_length(points: dict[str, np.ndarray], names: tuple[str, ...]) -> np.ndarray:
@@ -158,13 +162,9 @@ def _lengths(points: dict[str, np.ndarray]) -> dict[str, float]:
 
 
 def robot_ik_points_w(robot: RobotModel, qpos: np.ndarray) -> dict[str, np.ndarray]:
-    """World positions ``(3,)`` of the robot's IK points at ``qpos``, keyed by human joint."""
-    import mujoco
-
-    data = mujoco.MjData(robot.model)
-    data.qpos[:] = qpos
-    mujoco.mj_kinematics(robot.model, data)
-    positions = robot.point_positions_w(data, robot.ik_body_ids, robot.ik_offsets_m)
+    """World positions ``(3,)`` of the robot's IK points at a fixed pose ``qpos`` (its frames are
+    kept, :mod:`crossbfm.retarget.robot_poses`), keyed by human joint."""
+    positions = robot.point_positions_w(pose_frames(robot, qpos), robot.ik_body_ids, robot.ik_offsets_m)
     return {p.human: positions[i] for i, p in enumerate(robot.config.ik_pairs)}
 
 
@@ -285,8 +285,6 @@ def build_ik_targets(
     Args:
         ground: The human's floor and foot contacts (neutral foot pitch, clearance, stance lock).
     """
-    import mujoco
-
     from crossbfm.retarget.hands import hand_rotation_targets_w
     from crossbfm.retarget.stance import follow_foot_clearance, lock_stance_feet, swing_lift_m
 
@@ -294,9 +292,7 @@ def build_ik_targets(
     scales = compute_scales(human, robot, settings.bone_scales)
     scaled = scaled_joint_positions_w(human, scales)
     frames = anatomical_frames_w(human, ground.foot_flat)
-    data = mujoco.MjData(robot.model)
-    data.qpos[:] = robot.standing_qpos
-    mujoco.mj_kinematics(robot.model, data)
+    data = standing_frames(robot)
     pairs = robot.config.ik_pairs
     num_frames = human.num_frames
     pos_w = np.empty((num_frames, len(pairs), 3))
@@ -319,4 +315,4 @@ def build_ik_targets(
     if settings.stance_foot_lock:
         release_frames = max(1, round(settings.lock_release_s * human.fps))
         pos_w, rot_w = lock_stance_feet(robot, pos_w, rot_w, ground.foot_contact, release_frames)
-    return IKTargets(pos_w=pos_w, rot_w=rot_w, scales=scales)
+    return IKTargets(pos_w=pos_w, rot_w=rot_w, scales=scales, scaled_joint_pos_w=scaled)
