@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,6 +52,36 @@ def make_backend(name: str, robot: RobotModel, settings: IKSettings, dt_s: float
     raise CrossBFMError(f"unknown IK backend {name!r}; backends: {list(BACKENDS)}")
 
 
+_IDLE_BACKENDS: OrderedDict[tuple, list[IKBackend]] = OrderedDict()
+"""Backends that finished a clip, by (name, robot, settings, time step); most recently used last."""
+_IDLE_BACKENDS_LOCK = threading.Lock()
+_IDLE_BACKEND_KEYS = 4
+
+
+def _take_backend(key: tuple) -> IKBackend:
+    """An idle backend built for ``key`` (name, robot, settings, time step), else a new one.
+
+    Building a backend is fixed work per clip: placo writes its kinematic model and loads it
+    (~40 ms on G1, as much as ~60 frames of its IK), mink ~6 ms. ``reset`` puts a used one in the
+    state of a new one (its next clip's output is byte-identical, ``tests/test_backend_pool.py``).
+    Each backend serves one clip at a time: a clip takes it out of the pool and
+    :func:`_return_backend` puts it back after the clip succeeds.
+    """
+    with _IDLE_BACKENDS_LOCK:
+        idle = _IDLE_BACKENDS.get(key)
+        if idle:
+            return idle.pop()
+    return make_backend(*key)
+
+
+def _return_backend(key: tuple, solver: IKBackend) -> None:
+    with _IDLE_BACKENDS_LOCK:
+        _IDLE_BACKENDS.setdefault(key, []).append(solver)
+        _IDLE_BACKENDS.move_to_end(key)
+        while len(_IDLE_BACKENDS) > _IDLE_BACKEND_KEYS:
+            _IDLE_BACKENDS.popitem(last=False)
+
+
 def initial_qpos(robot: RobotModel, root_pos_w: np.ndarray, root_rot_w: np.ndarray) -> np.ndarray:
     """The standing pose moved to the root target's position and heading ``(nq,)``."""
     qpos = robot.standing_qpos.copy()
@@ -83,7 +115,8 @@ def retarget_clip(
         raise InputError(f"{where}: non-finite human joint position at frame {human.start_frame + t} (joint {joint!r})")
     human_ground = analyse_human_ground(human, ground)
     targets = build_ik_targets(human, robot, human_ground, target_settings)
-    solver = make_backend(backend, robot, settings, human.dt_s) if isinstance(backend, str) else backend
+    pool_key = (backend, robot, settings, human.dt_s) if isinstance(backend, str) else None
+    solver = _take_backend(pool_key) if pool_key else backend
     root_pair = [p.point.body for p in robot.config.ik_pairs].index(robot.config.root_body)
     solver.reset(initial_qpos(robot, targets.pos_w[0, root_pair], targets.rot_w[0, root_pair]))
 
@@ -100,6 +133,8 @@ def retarget_clip(
         if not np.isfinite(qpos[t]).all():
             raise InputError(f"{where}: IK diverged (non-finite qpos) at frame {human.start_frame + t}")
     ik_seconds, ik_cpu_seconds = time.perf_counter() - ik_started, time.process_time() - ik_cpu_started
+    if pool_key:
+        _return_backend(pool_key, solver)
 
     post_cpu_started = time.process_time()
     poses = clip_poses(robot, qpos)
