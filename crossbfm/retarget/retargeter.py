@@ -100,8 +100,9 @@ def retarget_clip(
     ground: GroundSettings | None = None,
     targets: TargetSettings | None = None,
 ) -> RetargetResult:
-    """Retarget ``human`` onto ``robot`` with a backend name (:data:`BACKENDS`) or an
-    :class:`IKBackend` instance; an IK failure raises :class:`InputError` with clip and frame."""
+    """Retarget ``human`` onto ``robot`` with a backend name (:data:`BACKENDS`: built once per
+    robot, settings and time step and reused by later clips) or an :class:`IKBackend` instance; an
+    IK failure raises :class:`InputError` with clip and frame."""
     settings = settings or IKSettings()
     ground = ground or GroundSettings()
     target_settings = targets or TargetSettings()
