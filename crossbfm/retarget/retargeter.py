@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,7 +18,7 @@ from crossbfm.retarget.metrics import quality_metrics
 from crossbfm.retarget.poses import clip_poses
 from crossbfm.retarget.requirements import check_retargetable
 from crossbfm.retarget.slip import human_toe_slip_m_s, robot_foot_slip_m_s
-from crossbfm.retarget.targets import KEY_BODY_HUMAN, TargetSettings, build_ik_targets, scaled_joint_positions_w
+from crossbfm.retarget.targets import KEY_BODY_HUMAN, TargetSettings, build_ik_targets
 from crossbfm.robots.model import RobotModel
 
 BACKENDS = ("mink", "placo")
@@ -50,6 +52,36 @@ def make_backend(name: str, robot: RobotModel, settings: IKSettings, dt_s: float
     raise CrossBFMError(f"unknown IK backend {name!r}; backends: {list(BACKENDS)}")
 
 
+_IDLE_BACKENDS: OrderedDict[tuple, list[IKBackend]] = OrderedDict()
+"""Backends that finished a clip, by (name, robot, settings, time step); most recently used last."""
+_IDLE_BACKENDS_LOCK = threading.Lock()
+_IDLE_BACKEND_KEYS = 4
+
+
+def _take_backend(key: tuple) -> IKBackend:
+    """An idle backend built for ``key`` (name, robot, settings, time step), else a new one.
+
+    Building a backend is fixed work per clip: placo writes its kinematic model and loads it
+    (~40 ms on G1, as much as ~60 frames of its IK), mink ~6 ms. ``reset`` puts a used one in the
+    state of a new one (its next clip's output is byte-identical, ``tests/test_backend_pool.py``).
+    Each backend serves one clip at a time: a clip takes it out of the pool and
+    :func:`_return_backend` puts it back after the clip succeeds.
+    """
+    with _IDLE_BACKENDS_LOCK:
+        idle = _IDLE_BACKENDS.get(key)
+        if idle:
+            return idle.pop()
+    return make_backend(*key)
+
+
+def _return_backend(key: tuple, solver: IKBackend) -> None:
+    with _IDLE_BACKENDS_LOCK:
+        _IDLE_BACKENDS.setdefault(key, []).append(solver)
+        _IDLE_BACKENDS.move_to_end(key)
+        while len(_IDLE_BACKENDS) > _IDLE_BACKEND_KEYS:
+            _IDLE_BACKENDS.popitem(last=False)
+
+
 def initial_qpos(robot: RobotModel, root_pos_w: np.ndarray, root_rot_w: np.ndarray) -> np.ndarray:
     """The standing pose moved to the root target's position and heading ``(nq,)``."""
     qpos = robot.standing_qpos.copy()
@@ -68,8 +100,9 @@ def retarget_clip(
     ground: GroundSettings | None = None,
     targets: TargetSettings | None = None,
 ) -> RetargetResult:
-    """Retarget ``human`` onto ``robot`` with a backend name (:data:`BACKENDS`) or an
-    :class:`IKBackend` instance; an IK failure raises :class:`InputError` with clip and frame."""
+    """Retarget ``human`` onto ``robot`` with a backend name (:data:`BACKENDS`: built once per
+    robot, settings and time step and reused by later clips) or an :class:`IKBackend` instance; an
+    IK failure raises :class:`InputError` with clip and frame."""
     settings = settings or IKSettings()
     ground = ground or GroundSettings()
     target_settings = targets or TargetSettings()
@@ -83,7 +116,8 @@ def retarget_clip(
         raise InputError(f"{where}: non-finite human joint position at frame {human.start_frame + t} (joint {joint!r})")
     human_ground = analyse_human_ground(human, ground)
     targets = build_ik_targets(human, robot, human_ground, target_settings)
-    solver = make_backend(backend, robot, settings, human.dt_s) if isinstance(backend, str) else backend
+    pool_key = (backend, robot, settings, human.dt_s) if isinstance(backend, str) else None
+    solver = _take_backend(pool_key) if pool_key else backend
     root_pair = [p.point.body for p in robot.config.ik_pairs].index(robot.config.root_body)
     solver.reset(initial_qpos(robot, targets.pos_w[0, root_pair], targets.rot_w[0, root_pair]))
 
@@ -97,9 +131,11 @@ def retarget_clip(
             qpos[t], iterations[t] = solver.solve(targets.pos_w[t], targets.rot_w[t])
         except CrossBFMError as exc:
             raise InputError(f"{where}: IK failed at frame {human.start_frame + t}: {exc}") from exc
-        if not np.all(np.isfinite(qpos[t])):
+        if not np.isfinite(qpos[t]).all():
             raise InputError(f"{where}: IK diverged (non-finite qpos) at frame {human.start_frame + t}")
     ik_seconds, ik_cpu_seconds = time.perf_counter() - ik_started, time.process_time() - ik_cpu_started
+    if pool_key:
+        _return_backend(pool_key, solver)
 
     post_cpu_started = time.process_time()
     poses = clip_poses(robot, qpos)
@@ -108,7 +144,7 @@ def retarget_clip(
     key_pos[:, present] = poses.points_w(robot.key_body_ids[present], robot.key_offsets_m[present])
     lowest_before = robot.collision.lowest_point_z(poses.geom_xpos, poses.geom_xmat)
     shift = ground_heights_m(human_ground, targets.scales.leg, ground) - lowest_before
-    key_target = scaled_joint_positions_w(human, targets.scales)[:, [human.skeleton.index(n) for n in KEY_BODY_HUMAN]]
+    key_target = targets.scaled_joint_pos_w[:, [human.skeleton.index(n) for n in KEY_BODY_HUMAN]]
     metrics = quality_metrics(
         key_pos_w=key_pos,
         key_target_w=key_target,
