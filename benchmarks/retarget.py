@@ -24,8 +24,12 @@ slip), ``-collision`` (mink's collision-avoidance limit on: self-contacts and it
 
 Speed columns: "frames/s" IK frames per CPU-second, "e2e f/s" frames per CPU-second of the whole
 ``retarget_clip`` call (targets, IK, post-IK pass), "post/IK %" the post-IK pass's CPU time over
-the IK's. ``--baseline DIR`` runs this script first on the toolkit at ``DIR`` (a checkout from
-before a change, its package first on ``PYTHONPATH``), then here, and prints both side by side.
+the IK's. ``--baseline DIR`` first times the toolkit at ``DIR`` (a checkout from before a change,
+its package first on ``PYTHONPATH``) by ``_retarget_baseline.py``, which uses only the APIs every
+checkout has (so the filing baseline of issues #14 and #18, a575c5a, runs): the methods with a toolkit
+backend and default target settings, at the same IK settings; then runs here and prints both speeds
+side by side, with the ratio issues #14 and #18's end-to-end targets need over the filing figures
+(:data:`ISSUE_TARGETS`); the quality columns are this checkout's only.
 Slip (a) is the foot body origin's, (b) the foot's lowest material point's, both while near the
 floor (:mod:`crossbfm.retarget.slip`); "toe" is the scaled human toe's on the same terms, and
 "toe|heel" rule (b) on the human foot as two points, toe joint and heel (the robot's figure counts
@@ -68,6 +72,7 @@ METHODS: dict[str, tuple[str, IKSettings, TargetSettings]] = {
     "crossbfm-mink-no-feet": ("mink", IKSettings(), NO_FEET),
     "crossbfm-mink-collision": ("mink", IKSettings(self_collision=True), TargetSettings()),
     "crossbfm-mink-1-iteration": ("mink", IKSettings(max_iterations=1), TargetSettings()),
+    "crossbfm-placo-1-iteration": ("placo", IKSettings(max_iterations=1), TargetSettings()),
 }
 """Method: (backend, IK settings, target settings)."""
 COLUMNS = (
@@ -253,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
         "methods), then on this one, and print the speed of both side by side",
     )
     args = parser.parse_args(argv)
-    baseline = _run_baseline(args.baseline, argv if argv is not None else sys.argv[1:]) if args.baseline else None
+    baseline = _run_baseline(args.baseline, args) if args.baseline else None
 
     shared = shared_dir()
     import os
@@ -309,42 +314,75 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _run_baseline(checkout: Path, argv: list[str]) -> dict:
-    """Summary of this benchmark run on ``checkout``'s toolkit (its package first on the path)."""
+ISSUE_TARGETS = {
+    ("g1", "crossbfm-mink"): ("#14", 1000, 1137),
+    ("g1", "crossbfm-placo"): ("#18", 5000, 3114),
+}
+"""(robot, method): (issue, end-to-end target [frames/CPU-s], the figure at filing on the issue's
+machine). With ``--baseline`` at the filing commit (a575c5a) the target is met where the e2e ratio
+to the baseline in the same run reaches target / figure at filing (the machines differ in speed)."""
+
+
+def _run_baseline(checkout: Path, args: argparse.Namespace) -> dict:
+    """Speed of ``checkout``'s toolkit (its package first on the path) on the same robots and
+    clips, by ``_retarget_baseline.py``: the methods with a toolkit backend and default target
+    settings, each with its IK settings that differ from this checkout's defaults."""
+    import dataclasses
     import os
     import subprocess
     import tempfile
 
-    kept, skip = [], False
-    for arg in argv:
-        if skip:
-            skip = False
-        elif arg in ("--baseline", "--json"):
-            skip = True
-        elif not arg.startswith(("--baseline=", "--json=")):
-            kept.append(arg)
+    defaults = IKSettings()
+    methods, not_run = {}, {}
+    for method in args.methods:
+        backend, settings, targets = METHODS[method]
+        if backend == "gmr":
+            not_run[method] = "the peer is this script's own loop"
+        elif targets != TargetSettings():
+            not_run[method] = "needs target settings"
+        else:
+            changed = {f.name: getattr(settings, f.name) for f in dataclasses.fields(settings)
+                       if getattr(settings, f.name) != getattr(defaults, f.name)}
+            methods[method] = {"backend": backend, "ik_settings": changed}
+    spec = {"robots": args.robots, "clips": args.clips, "frames": args.frames, "methods": methods}
     with tempfile.TemporaryDirectory() as folder:
-        out = Path(folder) / "baseline.json"
+        spec_path, out = Path(folder) / "spec.json", Path(folder) / "baseline.json"
+        spec_path.write_text(json.dumps(spec))
         env = {**os.environ, "PYTHONPATH": str(checkout.resolve())}
-        subprocess.run([sys.executable, str(Path(__file__).resolve()), *kept, "--json", str(out)], env=env, check=True,
-                       stdout=subprocess.DEVNULL)
-        return json.loads(out.read_text())["summary"]
+        script = Path(__file__).resolve().with_name("_retarget_baseline.py")
+        subprocess.run([sys.executable, str(script), str(spec_path), str(out)], env=env, check=True, stdout=subprocess.DEVNULL)
+        baseline = json.loads(out.read_text())
+    baseline["not_run"].update(not_run)
+    return baseline
 
 
 def _print_against_baseline(baseline: dict, summary: dict, checkout: Path) -> None:
-    print(f"\nbefore = {checkout}, after = this checkout (same clips and methods, one after the other)")
+    print(f"\nbefore = {checkout}, after = this checkout (same clips, robots and IK settings, before first); "
+          "n/a: not run on the baseline")
     rows = [["robot", "method", "IK f/s before", "after", "ratio", "e2e f/s before", "after", "ratio",
-             "non-IK/IK % before", "after", "post-IK/IK % after"]]
+             "non-IK/IK % before", "after", "post-IK/IK % after", "issue target (e2e)"]]
     for robot_name, per_method in summary.items():
         for method, after in per_method.items():
-            before = baseline.get(robot_name, {}).get(method)
+            before = baseline["summary"].get(robot_name, {}).get(method)
+            issue = ISSUE_TARGETS.get((robot_name, method))
+            target = ""
+            if issue is not None:
+                needed = issue[1] / issue[2]
+                target = f"{issue[0]} {issue[1]:,} vs {issue[2]:,} at filing: needs >= {needed:.2f}x"
+                if before is not None:
+                    met = after["fps_end_to_end"] / before["fps_end_to_end"] >= needed
+                    target += " (met)" if met else " (NOT met)"
             if before is None:
+                reason = baseline["not_run"].get(method, "not run")
+                rows.append([robot_name, method, "n/a", f"{after['fps']:.0f}", "", "n/a", f"{after['fps_end_to_end']:.0f}", "",
+                             "n/a", f"{100 * after['non_ik_share']:.0f}",
+                             _cell("post_ik_share", "{:.0f}", after.get("post_ik_share")), target or reason])
                 continue
             rows.append([robot_name, method, f"{before['fps']:.0f}", f"{after['fps']:.0f}", f"{after['fps'] / before['fps']:.2f}x",
                          f"{before['fps_end_to_end']:.0f}", f"{after['fps_end_to_end']:.0f}",
                          f"{after['fps_end_to_end'] / before['fps_end_to_end']:.2f}x",
                          f"{100 * before['non_ik_share']:.0f}", f"{100 * after['non_ik_share']:.0f}",
-                         _cell("post_ik_share", "{:.0f}", after.get("post_ik_share"))])
+                         _cell("post_ik_share", "{:.0f}", after.get("post_ik_share")), target])
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     for row in rows:
         print("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)))

@@ -31,10 +31,15 @@ _UNBOUNDED = 1e30
 
 class StackedPointTask(mink.Task):
     """Position tasks of the K IK points and orientation tasks of the bodies that have one, as
-    one mink task: error ``(3 Kp + 3 Ko,)`` (positions [m], then world-frame rotation vectors [rad])."""
+    one mink task: error ``(3 Kp + 3 Ko,)`` (positions [m], then world-frame rotation vectors [rad]).
+
+    Per iteration it costs one ``mj_jac`` / ``mj_jacBody`` per body and one ``mju_mulQuat`` +
+    ``mju_quat2Vel`` per orientation, written into preallocated rows (no Python object per body).
+    """
 
     def __init__(self, robot: RobotModel) -> None:
         pairs = robot.config.ik_pairs
+        nv = robot.model.nv
         self.position_pairs = np.array([k for k, p in enumerate(pairs) if p.position_weight > 0])
         self.orientation_pairs = np.array([k for k, p in enumerate(pairs) if p.orientation_weight > 0])
         self.position_bodies = robot.ik_body_ids[self.position_pairs]
@@ -45,19 +50,22 @@ class StackedPointTask(mink.Task):
             np.repeat([pairs[k].orientation_weight for k in self.orientation_pairs], 3),
         ])
         super().__init__(cost=self.full_cost.copy(), gain=1.0, lm_damping=0.0)
+        self.rows = self.full_cost.size
+        self.first_orientation_row = 3 * len(self.position_pairs)
         self.pos_target_w = np.zeros((len(self.position_pairs), 3))
         self.target_quat_inverse = np.tile([1.0, 0.0, 0.0, 0.0], (len(self.orientation_pairs), 1))
         """``(Ko, 4)`` inverses of the orientation targets (``w x y z``)."""
-        nv = robot.model.nv
-        self._jac = np.zeros((len(self.position_pairs) + len(self.orientation_pairs), 3, nv))
+        self._relative_quat = np.empty(4)
+        self._jacobian_buffer = np.zeros((self.rows, nv))
+        self._error_buffer = np.zeros(self.rows)
 
     def set_targets(self, pos_w: np.ndarray, rot_w: np.ndarray) -> None:
         """Targets of all K pairs ``(K, 3)`` / ``(K, 3, 3)`` (unused rows are ignored)."""
         self.pos_target_w[:] = pos_w[self.position_pairs]
-        quat = np.empty(4)
+        inverse = self.target_quat_inverse
         for k, pair in enumerate(self.orientation_pairs.tolist()):
-            mujoco.mju_mat2Quat(quat, rot_w[pair].reshape(-1))
-            mujoco.mju_negQuat(self.target_quat_inverse[k], quat)
+            mujoco.mju_mat2Quat(inverse[k], rot_w[pair].reshape(-1))
+        np.negative(inverse[:, 1:], out=inverse[:, 1:])
 
     def set_cost_mask(self, position_mask: np.ndarray | None) -> None:
         """Keep the position cost only of pairs where ``position_mask`` (K,) is true (``None``: all)."""
@@ -71,39 +79,42 @@ class StackedPointTask(mink.Task):
         rot = data.xmat[self.position_bodies].reshape(-1, 3, 3)
         return data.xpos[self.position_bodies] + np.einsum("kij,kj->ki", rot, self.offsets_m)
 
-    def _error(self, data, points_w: np.ndarray) -> np.ndarray:
+    def _error_into(self, data, points_w: np.ndarray, error: np.ndarray) -> None:
         """Position errors, then world-frame rotation vectors of ``R R*^T`` (``q q*^-1`` by MuJoCo's
-        quaternion functions, principal angle)."""
-        first = 3 * len(self.position_pairs)
-        error = np.empty(first + 3 * len(self.orientation_pairs))
-        error[:first] = (points_w - self.pos_target_w).reshape(-1)
-        relative = np.empty(4)
+        quaternion functions, principal angle), written into ``error`` ``(rows,)``."""
+        first = self.first_orientation_row
+        np.subtract(points_w, self.pos_target_w, out=error[:first].reshape(-1, 3))
+        relative, xquat, inverse = self._relative_quat, data.xquat, self.target_quat_inverse
         for k, body in enumerate(self.orientation_bodies.tolist()):
-            mujoco.mju_mulQuat(relative, data.xquat[body], self.target_quat_inverse[k])
+            mujoco.mju_mulQuat(relative, xquat[body], inverse[k])
             mujoco.mju_quat2Vel(error[first + 3 * k : first + 3 * k + 3], relative, 1.0)
-        return error
 
-    def _jacobian(self, model, data, points_w: np.ndarray) -> np.ndarray:
-        jac = self._jac
-        for k, body in enumerate(self.position_bodies):
-            mujoco.mj_jac(model, data, jac[k], None, points_w[k], body)
-        first = len(self.position_bodies)
-        for k, body in enumerate(self.orientation_bodies):
-            mujoco.mj_jacBody(model, data, None, jac[first + k], body)
-        return jac.reshape(-1, model.nv)
+    def _jacobian_into(self, model, data, points_w: np.ndarray, jacobian: np.ndarray) -> None:
+        """World-frame Jacobian of the error written into ``jacobian`` ``(rows, nv)``."""
+        for k, body in enumerate(self.position_bodies.tolist()):
+            mujoco.mj_jac(model, data, jacobian[3 * k : 3 * k + 3], None, points_w[k], body)
+        first = self.first_orientation_row
+        for k, body in enumerate(self.orientation_bodies.tolist()):
+            mujoco.mj_jacBody(model, data, None, jacobian[first + 3 * k : first + 3 * k + 3], body)
 
     def compute_error(self, configuration: mink.Configuration) -> np.ndarray:
-        return self._error(configuration.data, self._points_w(configuration.data))
+        self._error_into(configuration.data, self._points_w(configuration.data), self._error_buffer)
+        return self._error_buffer.copy()
 
     def compute_jacobian(self, configuration: mink.Configuration) -> np.ndarray:
-        return self._jacobian(configuration.model, configuration.data, self._points_w(configuration.data))
+        data = configuration.data
+        self._jacobian_into(configuration.model, data, self._points_w(data), self._jacobian_buffer)
+        return self._jacobian_buffer.copy()
 
-    def compute_qp_residual(self, configuration: mink.Configuration) -> tuple[np.ndarray, np.ndarray, float]:
-        """mink's weighted residual, the IK points computed once for the error and the Jacobian."""
-        points_w = self._points_w(configuration.data)
-        return self._weighted_residual(
-            self._error(configuration.data, points_w), self._jacobian(configuration.model, configuration.data, points_w)
-        )
+    def weighted_residual_into(self, model, data, weighted_jacobian: np.ndarray, weighted_error: np.ndarray) -> None:
+        """mink's weighted residual (``cost J`` and ``-cost e``, see ``Task.compute_qp_residual``)
+        written into the given rows, the IK points computed once for the error and the Jacobian."""
+        points_w = self._points_w(data)
+        self._jacobian_into(model, data, points_w, weighted_jacobian)
+        weighted_jacobian *= self.cost[:, None]
+        self._error_into(data, points_w, weighted_error)
+        weighted_error *= self.cost
+        np.negative(weighted_error, out=weighted_error)
 
 
 class MinkBackend:
@@ -143,6 +154,14 @@ class MinkBackend:
             if settings.self_collision
             else None
         )
+        # the QP's weighted residual rows, stacked as mink.solve_ik stacks them: the IK points', then
+        # the posture task's (its weighted Jacobian, cost x identity without the free joint, is constant)
+        rows = self.points.rows
+        self.weighted_jacobian = np.zeros((rows + model.nv, model.nv))
+        self.weighted_jacobian[rows:] = self.posture.cost[:, None] * self.posture.compute_jacobian(self.configuration)
+        self.weighted_error = np.zeros(rows + model.nv)
+        self._posture_error = np.zeros(model.nv)
+        self._free_dofs = np.flatnonzero(model.jnt_type[model.dof_jntid] == mujoco.mjtJoint.mjJNT_FREE)
         self.first = True
 
     def reset(self, qpos: np.ndarray) -> None:
@@ -152,13 +171,19 @@ class MinkBackend:
     def _velocity(self, dt_s: float, speed_limited: bool) -> np.ndarray:
         """The QP's solution: tangent velocity ``(nv,)`` for one step of ``dt_s``."""
         configuration = self.configuration
-        nv = configuration.model.nv
-        residuals = [task.compute_qp_residual(configuration) for task in self.tasks]
-        weighted = np.vstack([r[0] for r in residuals])
+        model, data = configuration.model, configuration.data
+        nv, point_rows = model.nv, self.points.rows
+        weighted, error = self.weighted_jacobian, self.weighted_error
+        self.points.weighted_residual_into(model, data, weighted[:point_rows], error[:point_rows])
+        # the posture task's residual as mink computes it: q - q* on the manifold, none on the free joint
+        posture_error = self._posture_error
+        mujoco.mj_differentiatePos(model, posture_error, 1.0, self.posture.target_q, data.qpos)
+        posture_error[self._free_dofs] = 0.0
+        np.multiply(self.posture.cost, -posture_error, out=error[point_rows:])
         hessian = weighted.T @ weighted
-        hessian.flat[:: nv + 1] += self.settings.damping + sum(r[2] for r in residuals)
-        linear = -(np.concatenate([r[1] for r in residuals]) @ weighted)
-        q = configuration.q[self.limited_qpos]
+        hessian.flat[:: nv + 1] += self.settings.damping  # both tasks' Levenberg-Marquardt damping is 0
+        linear = -(error @ weighted)
+        q = data.qpos[self.limited_qpos]
         upper = np.full(nv, _UNBOUNDED)
         lower = np.full(nv, -_UNBOUNDED)
         upper[self.limited_dofs] = self.position_gain * (self.upper_qpos - q)
@@ -183,7 +208,7 @@ class MinkBackend:
         for it in range(1, iterations + 1):
             velocity = self._velocity(dt_s, speed_limited)
             self.configuration.integrate_inplace(velocity, dt_s)
-            if np.max(np.abs(velocity)) * dt_s < self.settings.tolerance_rad:
+            if np.abs(velocity).max() * dt_s < self.settings.tolerance_rad:
                 return it
         return iterations
 
@@ -199,4 +224,4 @@ class MinkBackend:
         else:
             # the speed limit holds over the whole frame: each iteration gets an equal share
             used = self._iterate(settings.max_iterations, self.dt_s / settings.max_iterations, settings.velocity_limits)
-        return self.configuration.q.copy(), used
+        return self.configuration.data.qpos.copy(), used

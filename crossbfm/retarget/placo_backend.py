@@ -10,9 +10,11 @@ placo weight = mink cost squared (mink weights the residual, placo its square no
 
 from __future__ import annotations
 
+import math
 import tempfile
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from crossbfm.errors import ConfigError, CrossBFMError
@@ -84,6 +86,8 @@ class PlacoBackend:
                 orientation.configure(f"orientation_{k}", "soft", pair.orientation_weight**2)
             self.position_tasks.append(position)
             self.orientation_tasks.append(orientation)
+        self.position_targets = [(k, task) for k, task in enumerate(self.position_tasks) if task is not None]
+        self.orientation_targets = [(k, task) for k, task in enumerate(self.orientation_tasks) if task is not None]
         self.posture = self.solver.add_joints_task()
         standing = dict(zip(robot.joint_names, robot.standing_qpos[robot.joint_qpos_adr].tolist(), strict=True))
         self.posture.set_joints(standing)
@@ -118,30 +122,31 @@ class PlacoBackend:
     def _qpos(self) -> np.ndarray:
         """MuJoCo ``qpos`` of placo's state ``q`` (free joint ``x y z qx qy qz qw`` relative to its
         placement, then the joints at their offsets); root quaternion ``w x y z`` with ``w >= 0``."""
-        import mujoco
-
         q = self.wrapper.state.q
         qpos = np.empty(self.robot.model.nq)
         qpos[:3] = self.placement_pos + self.placement_rot @ q[:3]
-        mujoco.mju_mulQuat(qpos[3:7], self.placement_quat, q[[6, 3, 4, 5]])
-        qpos[3:7] /= np.linalg.norm(qpos[3:7]) if qpos[3] >= 0 else -np.linalg.norm(qpos[3:7])
+        root_quat = qpos[3:7]
+        mujoco.mju_mulQuat(root_quat, self.placement_quat, q[[6, 3, 4, 5]])
+        norm = math.sqrt(root_quat @ root_quat)  # np.linalg.norm's formula, without its overhead
+        root_quat /= norm if root_quat[0] >= 0 else -norm
         qpos[self.robot.joint_qpos_adr] = q[self.joint_offsets]
         return qpos
 
     def _iterate(self, iterations: int, dt_s: float, velocity_limits: bool) -> int:
-        self.solver.dt = dt_s
-        self.solver.enable_velocity_limits(velocity_limits)
-        previous = self.wrapper.state.q.copy()
+        solver, wrapper, tolerance = self.solver, self.wrapper, self.settings.tolerance_rad
+        solver.dt = dt_s
+        solver.enable_velocity_limits(velocity_limits)
+        previous = wrapper.state.q[7:].copy()
         for it in range(1, iterations + 1):
             try:
-                self.solver.solve(True)
+                solver.solve(True)
             except RuntimeError as exc:
                 raise CrossBFMError(f"placo QP failed: {exc}") from exc
-            self.wrapper.update_kinematics()
-            q = self.wrapper.state.q
-            if np.max(np.abs(q[7:] - previous[7:])) < self.settings.tolerance_rad:
+            wrapper.update_kinematics()
+            joints = wrapper.state.q[7:]  # a view of the state, which the solve may reallocate
+            if np.abs(joints - previous).max() < tolerance:
                 return it
-            previous = q.copy()
+            previous = joints.copy()
         return iterations
 
     def _set_weights(self, position_mask: np.ndarray | None) -> None:
@@ -151,11 +156,10 @@ class PlacoBackend:
                 task.configure(f"position_{k}", "soft", pair.position_weight**2 if on else 0.0)
 
     def solve(self, pos_w: np.ndarray, rot_w: np.ndarray) -> tuple[np.ndarray, int]:
-        for k in range(len(pos_w)):
-            if self.position_tasks[k] is not None:
-                self.position_tasks[k].target_world = pos_w[k]
-            if self.orientation_tasks[k] is not None:
-                self.orientation_tasks[k].R_world_frame = rot_w[k]
+        for k, task in self.position_targets:
+            task.target_world = pos_w[k]
+        for k, task in self.orientation_targets:
+            task.R_world_frame = rot_w[k]
         settings = self.settings
         if self.first:
             self.first = False

@@ -1,0 +1,68 @@
+"""The speed half of ``retarget.py``, by the APIs every checkout of the toolkit has, so that
+``retarget.py --baseline DIR`` can time an older checkout (e.g. a575c5a, the code issues #14 and
+#18 were filed against, which has no foot-slip metrics, target settings or self-collision option).
+
+    PYTHONPATH=DIR python benchmarks/_retarget_baseline.py SPEC.json OUT.json
+
+``SPEC.json``: ``{"robots": [...], "clips": [...], "frames": N, "methods": {name: {"backend": "mink",
+"ik_settings": {field: value}}}}`` (the IK settings that differ from the defaults of the checkout
+that wrote it). ``OUT.json``: ``{"summary": {robot: {method: {...}}}, "not_run": {method: reason}}``
+with frames/s measured as in ``retarget.py``: IK frames per CPU-second (``timings_s["ik_cpu_s"]``),
+end to end per CPU-second of the ``retarget_clip`` call, and the non-IK share of the IK's time.
+A method whose settings this checkout lacks is left out, with the reason.
+
+Not a benchmark itself: ``retarget.py`` runs it, with the baseline's package first on the path.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from crossbfm.datasets.bvh import load_bvh
+from crossbfm.paths import shared_dir
+from crossbfm.retarget.base import IKSettings
+from crossbfm.retarget.retargeter import retarget_clip
+from crossbfm.robots import compile_robot
+
+
+def main(spec_path: str, out_path: str) -> int:
+    spec = json.loads(Path(spec_path).read_text())
+    shared = shared_dir()
+    os.environ.setdefault("CROSSBFM_ROBOT_PATH", str(shared / "menagerie"))
+    settings, not_run = {}, {}
+    for method, how in spec["methods"].items():
+        try:
+            settings[method] = IKSettings(**how["ik_settings"])
+        except TypeError as exc:
+            not_run[method] = f"IK settings {how['ik_settings']} not in this checkout ({exc})"
+    humans = []
+    for clip in spec["clips"]:
+        human = load_bvh(shared / "data" / "lafan1" / f"{clip}.bvh")
+        humans.append(human.slice_frames(0, spec["frames"]) if spec["frames"] else human)
+    summary: dict[str, dict[str, dict]] = {}
+    for robot_name in spec["robots"]:
+        robot = compile_robot(robot_name)
+        for method, ik_settings in settings.items():
+            frames = ik_cpu_s = total_cpu_s = 0.0
+            for human in humans:
+                started_cpu = time.process_time()
+                result = retarget_clip(human, robot, backend=spec["methods"][method]["backend"], settings=ik_settings)
+                total_cpu_s += time.process_time() - started_cpu
+                ik_cpu_s += result.timings_s["ik_cpu_s"]
+                frames += human.num_frames
+            summary.setdefault(robot_name, {})[method] = {
+                "fps": frames / ik_cpu_s,
+                "fps_end_to_end": frames / total_cpu_s,
+                "non_ik_share": (total_cpu_s - ik_cpu_s) / ik_cpu_s,
+            }
+            print(f"  baseline {robot_name:4s} {method:26s} {frames / ik_cpu_s:7.0f} frames/s", file=sys.stderr, flush=True)
+    Path(out_path).write_text(json.dumps({"summary": summary, "not_run": not_run}, indent=1, sort_keys=True) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(*sys.argv[1:]))
