@@ -7,7 +7,7 @@
 ``SPEC.json``: ``{"robots": [...], "clips": [...], "frames": N, "methods": {name: {"backend": "mink",
 "ik_settings": {field: value}}}}`` (the IK settings that differ from the defaults of the checkout
 that wrote it). ``OUT.json``: ``{"summary": {robot: {method: {...}}}, "not_run": {method: reason}}``
-with frames/s measured as in ``retarget.py``: IK frames per CPU-second (``timings_s["ik_cpu_s"]``),
+with frames/s measured as in ``retarget.py`` (after the same untimed warm-up): IK frames per CPU-second (``timings_s["ik_cpu_s"]``),
 end to end per CPU-second of the ``retarget_clip`` call, and the non-IK share of the IK's time.
 A method whose settings this checkout lacks is left out, with the reason.
 
@@ -28,6 +28,9 @@ from crossbfm.retarget.base import IKSettings
 from crossbfm.retarget.retargeter import retarget_clip
 from crossbfm.robots import compile_robot
 
+WARM_UP_FRAMES = 3
+"""retarget.py's: frames retargeted untimed per robot and method first."""
+
 
 def main(spec_path: str, out_path: str) -> int:
     spec = json.loads(Path(spec_path).read_text())
@@ -47,6 +50,8 @@ def main(spec_path: str, out_path: str) -> int:
     for robot_name in spec["robots"]:
         robot = compile_robot(robot_name)
         for method, ik_settings in settings.items():
+            # untimed, as in retarget.py: the process's one-time imports and caches
+            retarget_clip(humans[0].slice_frames(0, WARM_UP_FRAMES), robot, backend=spec["methods"][method]["backend"], settings=ik_settings)
             frames = ik_cpu_s = total_cpu_s = 0.0
             for human in humans:
                 started_cpu = time.process_time()

@@ -1,6 +1,6 @@
 """Retargeting benchmark: frames/s per core and quality, CrossBFM (mink, placo) beside GMR's approach.
 
-    python benchmarks/retarget.py [--robots g1 t1 n1] [--clips ...] [--frames N] [--baseline DIR] [--json FILE]
+    python benchmarks/retarget.py [--robots g1 t1 n1] [--clips ...] [--frames N] [--baseline DIR ...] [--json FILE]
 
 Needs ../shared (LAFAN1 clips, the G1 reference output and the Fourier N1 model; set
 ``CROSSBFM_SHARED`` elsewhere). Run it alone on the machine, single-threaded BLAS
@@ -20,11 +20,11 @@ stance-foot lock); it gets the per-bone scaled targets. Joint MAE is against ``g
 Ablations of CrossBFM's mink run, each changing one thing: ``-per-limb`` (one scale per limb
 instead of per bone: elbow / arm-tip error), ``-no-feet`` (no sole clearance, no stance lock: foot
 slip), ``-collision`` (mink's collision-avoidance limit on: self-contacts and its cost in frames/s),
-``-1-iteration`` (one IK iteration per frame instead of two: speed against quality).
+``-1-iteration`` (one IK iteration per frame instead of two, mink and placo: speed against quality).
 
 Speed columns: "frames/s" IK frames per CPU-second, "e2e f/s" frames per CPU-second of the whole
 ``retarget_clip`` call (targets, IK, post-IK pass), "post/IK %" the post-IK pass's CPU time over
-the IK's. ``--baseline DIR`` first times the toolkit at ``DIR`` (a checkout from before a change,
+the IK's. ``--baseline DIR ...`` first times the toolkit at each ``DIR`` (a checkout from before a change,
 its package first on ``PYTHONPATH``) by ``_retarget_baseline.py``, which uses only the APIs every
 checkout has (so the filing baseline of issues #14 and #18, a575c5a, runs): the methods with a toolkit
 backend and default target settings, at the same IK settings; then runs here and prints both speeds
@@ -75,6 +75,9 @@ METHODS: dict[str, tuple[str, IKSettings, TargetSettings]] = {
     "crossbfm-placo-1-iteration": ("placo", IKSettings(max_iterations=1), TargetSettings()),
 }
 """Method: (backend, IK settings, target settings)."""
+WARM_UP_FRAMES = 3
+"""Each robot and method first retargets this many frames untimed: the one-time imports and caches
+of a process (placo, a backend's module) are not counted against the first clip."""
 COLUMNS = (
     ("fps", "frames/s", "{:.0f}"),
     ("fps_end_to_end", "e2e f/s", "{:.0f}"),
@@ -253,12 +256,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=0, help="first N frames of each clip (0: whole clips)")
     parser.add_argument("--json", type=Path, help="also write every figure to this file")
     parser.add_argument(
-        "--baseline", type=Path,
-        help="a checkout of the toolkit from before a change: first run this benchmark on it (same clips, robots, "
-        "methods), then on this one, and print the speed of both side by side",
+        "--baseline", type=Path, nargs="+", default=[],
+        help="checkouts of the toolkit from before a change (e.g. main and the filing baseline a575c5a): first time "
+        "each (same clips, robots, IK settings), then this one, and print the speeds side by side",
     )
     args = parser.parse_args(argv)
-    baseline = _run_baseline(args.baseline, args) if args.baseline else None
+    baselines = {str(checkout): _run_baseline(checkout, args) for checkout in args.baseline}
 
     shared = shared_dir()
     import os
@@ -271,6 +274,9 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, dict[str, dict[str, dict]]] = {}
     for robot_name in args.robots:
         robot = compile_robot(robot_name)
+        warm_up = next(iter(humans.values())).slice_frames(0, WARM_UP_FRAMES)
+        for method in args.methods:
+            run_one(method, robot, warm_up, None)
         for clip, human in humans.items():
             ref_path = shared / "data" / "g1_reference" / f"{clip}.csv"
             reference = read_reference_csv(ref_path, robot.model.nq) if robot_name == "g1" and ref_path.is_file() else None
@@ -306,21 +312,23 @@ def main(argv: list[str] | None = None) -> int:
         print("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)))
     print(f"\nclips: {', '.join(args.clips)}; frames per clip: {args.frames or 'all'}; "
           f"frames/s = IK frames per CPU-second of one process")
-    if baseline is not None:
-        _print_against_baseline(baseline, summary, args.baseline)
+    for checkout, baseline in baselines.items():
+        _print_against_baseline(baseline, summary, checkout)
     if args.json:
         args.json.write_text(json.dumps({"clips": args.clips, "frames": args.frames, "summary": summary,
-                                         "baseline": baseline, "per_clip": results}, indent=1, sort_keys=True) + "\n")
+                                         "baselines": baselines, "per_clip": results}, indent=1, sort_keys=True) + "\n")
     return 0
 
 
+FILING_COMMIT = "a575c5a"
+"""The commit issues #14 and #18 were filed against: their targets are judged against it."""
 ISSUE_TARGETS = {
     ("g1", "crossbfm-mink"): ("#14", 1000, 1137),
     ("g1", "crossbfm-placo"): ("#18", 5000, 3114),
 }
 """(robot, method): (issue, end-to-end target [frames/CPU-s], the figure at filing on the issue's
-machine). With ``--baseline`` at the filing commit (a575c5a) the target is met where the e2e ratio
-to the baseline in the same run reaches target / figure at filing (the machines differ in speed)."""
+machine). With ``--baseline`` at :data:`FILING_COMMIT` the target is met where the e2e ratio to the
+baseline in the same run reaches target / figure at filing (the machines differ in speed)."""
 
 
 def _run_baseline(checkout: Path, args: argparse.Namespace) -> dict:
@@ -353,18 +361,21 @@ def _run_baseline(checkout: Path, args: argparse.Namespace) -> dict:
         subprocess.run([sys.executable, str(script), str(spec_path), str(out)], env=env, check=True, stdout=subprocess.DEVNULL)
         baseline = json.loads(out.read_text())
     baseline["not_run"].update(not_run)
+    commit = subprocess.run(["git", "-C", str(checkout), "rev-parse", "HEAD"], capture_output=True, text=True)
+    baseline["commit"] = commit.stdout.strip() if commit.returncode == 0 else "unknown"
     return baseline
 
 
-def _print_against_baseline(baseline: dict, summary: dict, checkout: Path) -> None:
-    print(f"\nbefore = {checkout}, after = this checkout (same clips, robots and IK settings, before first); "
-          "n/a: not run on the baseline")
+def _print_against_baseline(baseline: dict, summary: dict, checkout: str) -> None:
+    filing = baseline["commit"].startswith(FILING_COMMIT)
+    print(f"\nbefore = {checkout} ({baseline['commit'][:7]}{', the filing baseline' if filing else ''}), after = this "
+          "checkout (same clips, robots and IK settings, before first); n/a: not run on the baseline")
     rows = [["robot", "method", "IK f/s before", "after", "ratio", "e2e f/s before", "after", "ratio",
              "non-IK/IK % before", "after", "post-IK/IK % after", "issue target (e2e)"]]
     for robot_name, per_method in summary.items():
         for method, after in per_method.items():
             before = baseline["summary"].get(robot_name, {}).get(method)
-            issue = ISSUE_TARGETS.get((robot_name, method))
+            issue = ISSUE_TARGETS.get((robot_name, method)) if filing else None
             target = ""
             if issue is not None:
                 needed = issue[1] / issue[2]

@@ -33,8 +33,9 @@ class StackedPointTask(mink.Task):
     """Position tasks of the K IK points and orientation tasks of the bodies that have one, as
     one mink task: error ``(3 Kp + 3 Ko,)`` (positions [m], then world-frame rotation vectors [rad]).
 
-    Per iteration it costs one ``mj_jac`` / ``mj_jacBody`` per body and one ``mju_mulQuat`` +
-    ``mju_quat2Vel`` per orientation, written into preallocated rows (no Python object per body).
+    Per iteration it costs one ``mj_jac`` per IK point (giving the rotation rows too where the
+    pair also has an orientation task), one ``mj_jacBody`` per other orientation and one
+    ``mju_mulQuat`` + ``mju_quat2Vel`` per orientation, written into preallocated rows.
     """
 
     def __init__(self, robot: RobotModel) -> None:
@@ -56,6 +57,16 @@ class StackedPointTask(mink.Task):
         self.target_quat_inverse = np.tile([1.0, 0.0, 0.0, 0.0], (len(self.orientation_pairs), 1))
         """``(Ko, 4)`` inverses of the orientation targets (``w x y z``)."""
         self._relative_quat = np.empty(4)
+        position_rows = {int(pair): slice(3 * i, 3 * i + 3) for i, pair in enumerate(self.position_pairs)}
+        orientation_rows = {
+            int(pair): slice(self.first_orientation_row + 3 * i, self.first_orientation_row + 3 * i + 3)
+            for i, pair in enumerate(self.orientation_pairs)
+        }
+        self._jacobian_calls = [
+            (i, int(robot.ik_body_ids[pair]), position_rows[pair], orientation_rows.get(pair))
+            for i, pair in enumerate(self.position_pairs.tolist())
+        ] + [(None, int(robot.ik_body_ids[pair]), None, rows) for pair, rows in orientation_rows.items() if pair not in position_rows]
+        """``(point, body, position rows, orientation rows)``: one Jacobian call each."""
         self._jacobian_buffer = np.zeros((self.rows, nv))
         self._error_buffer = np.zeros(self.rows)
 
@@ -91,11 +102,12 @@ class StackedPointTask(mink.Task):
 
     def _jacobian_into(self, model, data, points_w: np.ndarray, jacobian: np.ndarray) -> None:
         """World-frame Jacobian of the error written into ``jacobian`` ``(rows, nv)``."""
-        for k, body in enumerate(self.position_bodies.tolist()):
-            mujoco.mj_jac(model, data, jacobian[3 * k : 3 * k + 3], None, points_w[k], body)
-        first = self.first_orientation_row
-        for k, body in enumerate(self.orientation_bodies.tolist()):
-            mujoco.mj_jacBody(model, data, None, jacobian[first + 3 * k : first + 3 * k + 3], body)
+        for point, body, position_rows, orientation_rows in self._jacobian_calls:
+            rotation = None if orientation_rows is None else jacobian[orientation_rows]
+            if point is None:
+                mujoco.mj_jacBody(model, data, None, rotation, body)
+            else:
+                mujoco.mj_jac(model, data, jacobian[position_rows], rotation, points_w[point], body)
 
     def compute_error(self, configuration: mink.Configuration) -> np.ndarray:
         self._error_into(configuration.data, self._points_w(configuration.data), self._error_buffer)
