@@ -461,3 +461,40 @@ def test_mink_backend_solves_the_qp_of_mink_solve_ik(walk, g1):
     ):
         expected = mink.solve_ik(backend.configuration, backend.tasks, dt_s, "daqp", settings.damping, limits=limits)
         np.testing.assert_allclose(backend._velocity(dt_s, speed_limited), expected, rtol=0, atol=1e-8)
+
+
+def test_stacked_point_task_jacobian_is_the_derivative_of_its_error(walk, g1):
+    """Every row of the task's Jacobian (position rows from ``mj_jac``, rotation rows shared with
+    the point's call or from ``mj_jacBody``) is the central difference of its error, at a pose off
+    the standing one with the targets on that pose (where the rotation vector's derivative is the
+    angular Jacobian)."""
+    import mink
+
+    from crossbfm.retarget.mink_backend import StackedPointTask
+
+    task = StackedPointTask(g1)
+    configuration = mink.Configuration(g1.model)
+    rng = np.random.default_rng(0)
+    qpos = g1.standing_qpos.copy()
+    qpos[g1.joint_qpos_adr] += rng.uniform(-0.3, 0.3, len(g1.joint_qpos_adr))
+    configuration.update(qpos)
+    data = configuration.data
+    pos_w = np.zeros((len(g1.config.ik_pairs), 3))
+    rot_w = np.tile(np.eye(3), (len(g1.config.ik_pairs), 1, 1))
+    pos_w[task.position_pairs] = task._points_w(data)
+    rot_w[task.orientation_pairs] = data.xmat[task.orientation_bodies].reshape(-1, 3, 3)
+    task.set_targets(pos_w, rot_w)
+    np.testing.assert_allclose(task.compute_error(configuration), 0.0, atol=1e-12)
+    jacobian = task.compute_jacobian(configuration)
+    step = 1e-6
+    numeric = np.empty_like(jacobian)
+    for dof in range(g1.model.nv):
+        errors = []
+        for sign in (1.0, -1.0):
+            moved = qpos.copy()
+            mujoco.mj_integratePos(g1.model, moved, sign * step * np.eye(g1.model.nv)[dof], 1.0)
+            configuration.update(moved)
+            errors.append(task.compute_error(configuration))
+        numeric[:, dof] = (errors[0] - errors[1]) / (2 * step)
+    assert np.count_nonzero(np.abs(jacobian) > 1e-3) > jacobian.size // 8  # a tree: each row moves with its chain only
+    np.testing.assert_allclose(jacobian, numeric, rtol=0, atol=1e-6)

@@ -2,16 +2,20 @@
 
 mink's ``FrameTask`` costs tens of microseconds of Python per body per iteration (Lie-group
 objects); the retargeter tracks 10-14 bodies, so :class:`StackedPointTask` implements mink's ``Task``
-interface for all pairs at once: one vectorised error and one ``mj_jac`` per point into a
-preallocated ``(6K, nv)`` Jacobian. Errors are world-frame (position, rotation vector), matched
-with MuJoCo's world-frame Jacobians.
+interface for all pairs at once: one ``mj_jac`` per point (its rotation rows too where the pair has
+an orientation task) and MuJoCo's quaternion functions for the rotation errors, written into
+preallocated rows. Errors are world-frame (position, rotation vector), matched with MuJoCo's
+world-frame Jacobians.
 
 Each iteration solves the QP of ``mink.solve_ik`` (the tasks' weighted residuals stacked into
-``H = W^T W + damping``, mink's ``ConfigurationLimit`` and ``VelocityLimit``), with two things done
-once instead of per iteration: the joint limits are simple bounds on the step (both mink limits
-bound one coordinate each, so they are daqp's box constraints, their intersection computed in
-numpy), and daqp is called without ``qpsolvers``' problem building and mink's limit check. Only
-the self-collision limit, where on, adds general inequality rows.
+``H = W^T W + damping``, mink's ``ConfigurationLimit`` and ``VelocityLimit``), with three things done
+once instead of per iteration: the stacked ``W`` is one preallocated matrix whose point rows are
+overwritten in place and whose posture rows (cost x identity without the free joint) are constant,
+so no per-task arrays are built or stacked (the same numbers in the same layout: every step is
+bit-identical to stacking mink's per-task residuals); the joint limits are simple bounds on the step
+(both mink limits bound one coordinate each, so they are daqp's box constraints, their
+intersection computed in numpy); and daqp is called without ``qpsolvers``' problem building and
+mink's limit check. Only the self-collision limit, where on, adds general inequality rows.
 """
 
 from __future__ import annotations
