@@ -1,6 +1,6 @@
 """Retargeting benchmark: frames/s per core and quality, CrossBFM (mink, placo) beside GMR's approach.
 
-    python benchmarks/retarget.py [--robots g1 t1 n1] [--clips ...] [--frames N] [--baseline DIR] [--json FILE]
+    python benchmarks/retarget.py [--robots g1 t1 n1] [--clips ...] [--frames N] [--baseline DIR ...] [--json FILE]
 
 Needs ../shared (LAFAN1 clips, the G1 reference output and the Fourier N1 model; set
 ``CROSSBFM_SHARED`` elsewhere). Run it alone on the machine, single-threaded BLAS
@@ -20,12 +20,16 @@ stance-foot lock); it gets the per-bone scaled targets. Joint MAE is against ``g
 Ablations of CrossBFM's mink run, each changing one thing: ``-per-limb`` (one scale per limb
 instead of per bone: elbow / arm-tip error), ``-no-feet`` (no sole clearance, no stance lock: foot
 slip), ``-collision`` (mink's collision-avoidance limit on: self-contacts and its cost in frames/s),
-``-1-iteration`` (one IK iteration per frame instead of two: speed against quality).
+``-1-iteration`` (one IK iteration per frame instead of two, mink and placo: speed against quality).
 
 Speed columns: "frames/s" IK frames per CPU-second, "e2e f/s" frames per CPU-second of the whole
 ``retarget_clip`` call (targets, IK, post-IK pass), "post/IK %" the post-IK pass's CPU time over
-the IK's. ``--baseline DIR`` runs this script first on the toolkit at ``DIR`` (a checkout from
-before a change, its package first on ``PYTHONPATH``), then here, and prints both side by side.
+the IK's. ``--baseline DIR ...`` first times the toolkit at each ``DIR`` (a checkout from before a change,
+its package first on ``PYTHONPATH``) by ``_retarget_baseline.py``, which uses only the APIs every
+checkout has (so the filing baseline of issues #14 and #18, a575c5a, runs): the methods with a toolkit
+backend and default target settings, at the same IK settings; then runs here and prints both speeds
+side by side, with the ratio issues #14 and #18's end-to-end targets need over the filing figures
+(:data:`ISSUE_TARGETS`); the quality columns are this checkout's only.
 Slip (a) is the foot body origin's, (b) the foot's lowest material point's, both while near the
 floor (:mod:`crossbfm.retarget.slip`); "toe" is the scaled human toe's on the same terms, and
 "toe|heel" rule (b) on the human foot as two points, toe joint and heel (the robot's figure counts
@@ -68,8 +72,12 @@ METHODS: dict[str, tuple[str, IKSettings, TargetSettings]] = {
     "crossbfm-mink-no-feet": ("mink", IKSettings(), NO_FEET),
     "crossbfm-mink-collision": ("mink", IKSettings(self_collision=True), TargetSettings()),
     "crossbfm-mink-1-iteration": ("mink", IKSettings(max_iterations=1), TargetSettings()),
+    "crossbfm-placo-1-iteration": ("placo", IKSettings(max_iterations=1), TargetSettings()),
 }
 """Method: (backend, IK settings, target settings)."""
+WARM_UP_FRAMES = 3
+"""Each robot and method first retargets this many frames untimed: the one-time imports and caches
+of a process (placo, a backend's module) are not counted against the first clip."""
 COLUMNS = (
     ("fps", "frames/s", "{:.0f}"),
     ("fps_end_to_end", "e2e f/s", "{:.0f}"),
@@ -248,12 +256,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=0, help="first N frames of each clip (0: whole clips)")
     parser.add_argument("--json", type=Path, help="also write every figure to this file")
     parser.add_argument(
-        "--baseline", type=Path,
-        help="a checkout of the toolkit from before a change: first run this benchmark on it (same clips, robots, "
-        "methods), then on this one, and print the speed of both side by side",
+        "--baseline", type=Path, nargs="+", default=[],
+        help="checkouts of the toolkit from before a change (e.g. main and the filing baseline a575c5a): first time "
+        "each (same clips, robots, IK settings), then this one, and print the speeds side by side",
     )
     args = parser.parse_args(argv)
-    baseline = _run_baseline(args.baseline, argv if argv is not None else sys.argv[1:]) if args.baseline else None
+    baselines = {str(checkout): _run_baseline(checkout, args) for checkout in args.baseline}
 
     shared = shared_dir()
     import os
@@ -266,6 +274,9 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, dict[str, dict[str, dict]]] = {}
     for robot_name in args.robots:
         robot = compile_robot(robot_name)
+        warm_up = next(iter(humans.values())).slice_frames(0, WARM_UP_FRAMES)
+        for method in args.methods:
+            run_one(method, robot, warm_up, None)
         for clip, human in humans.items():
             ref_path = shared / "data" / "g1_reference" / f"{clip}.csv"
             reference = read_reference_csv(ref_path, robot.model.nq) if robot_name == "g1" and ref_path.is_file() else None
@@ -301,50 +312,88 @@ def main(argv: list[str] | None = None) -> int:
         print("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)))
     print(f"\nclips: {', '.join(args.clips)}; frames per clip: {args.frames or 'all'}; "
           f"frames/s = IK frames per CPU-second of one process")
-    if baseline is not None:
-        _print_against_baseline(baseline, summary, args.baseline)
+    for checkout, baseline in baselines.items():
+        _print_against_baseline(baseline, summary, checkout)
     if args.json:
         args.json.write_text(json.dumps({"clips": args.clips, "frames": args.frames, "summary": summary,
-                                         "baseline": baseline, "per_clip": results}, indent=1, sort_keys=True) + "\n")
+                                         "baselines": baselines, "per_clip": results}, indent=1, sort_keys=True) + "\n")
     return 0
 
 
-def _run_baseline(checkout: Path, argv: list[str]) -> dict:
-    """Summary of this benchmark run on ``checkout``'s toolkit (its package first on the path)."""
+FILING_COMMIT = "a575c5a"
+"""The commit issues #14 and #18 were filed against: their targets are judged against it."""
+ISSUE_TARGETS = {
+    ("g1", "crossbfm-mink"): ("#14", 1000, 1137),
+    ("g1", "crossbfm-placo"): ("#18", 5000, 3114),
+}
+"""(robot, method): (issue, end-to-end target [frames/CPU-s], the figure at filing on the issue's
+machine). With ``--baseline`` at :data:`FILING_COMMIT` the target is met where the e2e ratio to the
+baseline in the same run reaches target / figure at filing (the machines differ in speed)."""
+
+
+def _run_baseline(checkout: Path, args: argparse.Namespace) -> dict:
+    """Speed of ``checkout``'s toolkit (its package first on the path) on the same robots and
+    clips, by ``_retarget_baseline.py``: the methods with a toolkit backend and default target
+    settings, each with its IK settings that differ from this checkout's defaults."""
+    import dataclasses
     import os
     import subprocess
     import tempfile
 
-    kept, skip = [], False
-    for arg in argv:
-        if skip:
-            skip = False
-        elif arg in ("--baseline", "--json"):
-            skip = True
-        elif not arg.startswith(("--baseline=", "--json=")):
-            kept.append(arg)
+    defaults = IKSettings()
+    methods, not_run = {}, {}
+    for method in args.methods:
+        backend, settings, targets = METHODS[method]
+        if backend == "gmr":
+            not_run[method] = "the peer is this script's own loop"
+        elif targets != TargetSettings():
+            not_run[method] = "needs target settings"
+        else:
+            changed = {f.name: getattr(settings, f.name) for f in dataclasses.fields(settings)
+                       if getattr(settings, f.name) != getattr(defaults, f.name)}
+            methods[method] = {"backend": backend, "ik_settings": changed}
+    spec = {"robots": args.robots, "clips": args.clips, "frames": args.frames, "methods": methods}
     with tempfile.TemporaryDirectory() as folder:
-        out = Path(folder) / "baseline.json"
+        spec_path, out = Path(folder) / "spec.json", Path(folder) / "baseline.json"
+        spec_path.write_text(json.dumps(spec))
         env = {**os.environ, "PYTHONPATH": str(checkout.resolve())}
-        subprocess.run([sys.executable, str(Path(__file__).resolve()), *kept, "--json", str(out)], env=env, check=True,
-                       stdout=subprocess.DEVNULL)
-        return json.loads(out.read_text())["summary"]
+        script = Path(__file__).resolve().with_name("_retarget_baseline.py")
+        subprocess.run([sys.executable, str(script), str(spec_path), str(out)], env=env, check=True, stdout=subprocess.DEVNULL)
+        baseline = json.loads(out.read_text())
+    baseline["not_run"].update(not_run)
+    commit = subprocess.run(["git", "-C", str(checkout), "rev-parse", "HEAD"], capture_output=True, text=True)
+    baseline["commit"] = commit.stdout.strip() if commit.returncode == 0 else "unknown"
+    return baseline
 
 
-def _print_against_baseline(baseline: dict, summary: dict, checkout: Path) -> None:
-    print(f"\nbefore = {checkout}, after = this checkout (same clips and methods, one after the other)")
+def _print_against_baseline(baseline: dict, summary: dict, checkout: str) -> None:
+    filing = baseline["commit"].startswith(FILING_COMMIT)
+    print(f"\nbefore = {checkout} ({baseline['commit'][:7]}{', the filing baseline' if filing else ''}), after = this "
+          "checkout (same clips, robots and IK settings, before first); n/a: not run on the baseline")
     rows = [["robot", "method", "IK f/s before", "after", "ratio", "e2e f/s before", "after", "ratio",
-             "non-IK/IK % before", "after", "post-IK/IK % after"]]
+             "non-IK/IK % before", "after", "post-IK/IK % after", "issue target (e2e)"]]
     for robot_name, per_method in summary.items():
         for method, after in per_method.items():
-            before = baseline.get(robot_name, {}).get(method)
+            before = baseline["summary"].get(robot_name, {}).get(method)
+            issue = ISSUE_TARGETS.get((robot_name, method)) if filing else None
+            target = ""
+            if issue is not None:
+                needed = issue[1] / issue[2]
+                target = f"{issue[0]} {issue[1]:,} vs {issue[2]:,} at filing: needs >= {needed:.2f}x"
+                if before is not None:
+                    met = after["fps_end_to_end"] / before["fps_end_to_end"] >= needed
+                    target += " (met)" if met else " (NOT met)"
             if before is None:
+                reason = baseline["not_run"].get(method, "not run")
+                rows.append([robot_name, method, "n/a", f"{after['fps']:.0f}", "", "n/a", f"{after['fps_end_to_end']:.0f}", "",
+                             "n/a", f"{100 * after['non_ik_share']:.0f}",
+                             _cell("post_ik_share", "{:.0f}", after.get("post_ik_share")), target or reason])
                 continue
             rows.append([robot_name, method, f"{before['fps']:.0f}", f"{after['fps']:.0f}", f"{after['fps'] / before['fps']:.2f}x",
                          f"{before['fps_end_to_end']:.0f}", f"{after['fps_end_to_end']:.0f}",
                          f"{after['fps_end_to_end'] / before['fps_end_to_end']:.2f}x",
                          f"{100 * before['non_ik_share']:.0f}", f"{100 * after['non_ik_share']:.0f}",
-                         _cell("post_ik_share", "{:.0f}", after.get("post_ik_share"))])
+                         _cell("post_ik_share", "{:.0f}", after.get("post_ik_share")), target])
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     for row in rows:
         print("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)))
