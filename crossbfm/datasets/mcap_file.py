@@ -53,13 +53,14 @@ MESSAGE_HEADER = np.dtype(
 
 def message_records(
     channel_id: int, sequence: np.ndarray, log_time_ns: np.ndarray, blocks: Sequence[Block]
-) -> tuple[bytes, np.ndarray]:
+) -> tuple[bytearray, np.ndarray]:
     """MCAP message records of ``T`` messages, concatenated, and each record's length ``(T,)``.
 
     Message ``i``'s payload is the concatenation over ``blocks`` of ``cells[i][keep[i]]``
-    (:func:`crossbfm.datasets.mcap_schema.encode_table`). Publish time = log time. Runs of
-    messages that keep every byte (all but a few: proto3 leaves out zero scalars) are copied as
-    one rectangle; only the others go through a boolean gather.
+    (:func:`crossbfm.datasets.mcap_schema.encode_table`). Publish time = log time. The records
+    are written once, into one buffer: runs of messages that keep every byte (all but a few:
+    proto3 leaves out zero scalars) are copied block by block into a rectangle of it; only the
+    others go through a boolean gather.
     """
     count = len(log_time_ns)
     sizes = np.zeros(count, np.int64)
@@ -75,21 +76,30 @@ def message_records(
     header["sequence"] = sequence
     header["log"] = log_time_ns
     header["publish"] = log_time_ns
-    table = np.concatenate([header.view(np.uint8).reshape(count, -1)] + [cells for cells, _ in blocks], axis=1)
-    # boundaries of runs of complete / incomplete messages
-    edges = np.flatnonzero(np.diff(complete.astype(np.int8))) + 1
-    pieces = []
-    for start, stop in zip(np.r_[0, edges], np.r_[edges, count], strict=True):
-        if complete[start]:
-            pieces.append(table[start:stop].tobytes())
+    columns = [header.view(np.uint8).reshape(count, -1)] + [cells for cells, _ in blocks]
+    keeps = [np.ones((1, 1), bool)] + [keep for _, keep in blocks]
+    lengths = sizes + MESSAGE_HEADER.itemsize
+    starts = np.cumsum(lengths) - lengths
+    records = bytearray(int(lengths.sum()))
+    out = np.frombuffer(records, np.uint8)
+    edges = np.flatnonzero(np.diff(complete.astype(np.int8))) + 1  # runs of complete / incomplete messages
+    runs = zip(np.r_[0, edges].tolist(), np.r_[edges, count].tolist(), strict=True) if count else ()
+    for first, stop in runs:
+        begin, end = int(starts[first]), int(starts[stop - 1] + lengths[stop - 1])
+        if complete[first]:
+            rows = out[begin:end].reshape(stop - first, -1)
+            column = 0
+            for cells in columns:
+                rows[:, column : column + cells.shape[1]] = cells[first:stop]
+                column += cells.shape[1]
         else:
-            mask = [np.ones((stop - start, MESSAGE_HEADER.itemsize), bool)]
-            mask += [
-                np.broadcast_to(keep[start:stop] if len(keep) == count else keep, (stop - start, cells.shape[1]))
-                for cells, keep in blocks
+            run = [cells[first:stop] for cells in columns]
+            mask = [
+                np.broadcast_to(keep[first:stop] if len(keep) == count else keep, part.shape)
+                for part, keep in zip(run, keeps, strict=True)
             ]
-            pieces.append(table[start:stop][np.concatenate(mask, axis=1)].tobytes())
-    return b"".join(pieces), sizes + MESSAGE_HEADER.itemsize
+            out[begin:end] = np.concatenate(run, axis=1)[np.concatenate(mask, axis=1)]
+    return records, lengths
 
 
 class ChunkedMcapFile:
