@@ -1,25 +1,29 @@
 """Ingest throughput on real LAFAN1 clips: parse, FK and MCAP write [frames/s], against the ``bvh`` package.
 
-    python benchmarks/ingest.py [--dir ../shared/data/lafan1] [--repeat 3] [--before REV] [--json FILE]
+    python benchmarks/ingest.py [--dir ../shared/data/lafan1] [--repeat 5] [--before REV] [--json FILE]
 
-Every step runs on one core in this process, best of ``--repeat`` runs per clip after one warm-up
-unit (lazy imports); rates are given per CPU second of this process (the per-core figure, robust
-to other load on a shared machine) and per wall second. The peer is the PyPI ``bvh`` package
-(0.3) doing the same parse: building its tree and turning every frame's values into a float array
-(it does no FK, so the ratio is generous to it). Targets (issues 3 and 18): parse + FK >= 100k
-frames/s per core and >= 5x the ``bvh`` package; end to end >= 60k. The machine's load average is
-printed because timings on a shared machine move with it.
+Every step runs on one core in this process. Each clip is timed in ``--repeat`` rounds after one
+warm-up unit (lazy imports); a round runs every step once, one after the other, so load that comes
+and goes on a shared machine reaches all of them alike, and each step's time is its median over
+the rounds. Rates are given per CPU second of this process (the per-core figure, robust to other
+load) and per wall second. The peer is the PyPI ``bvh`` package (0.3) doing the same parse:
+building its tree and turning every frame's values into a float array (it does no FK, so the
+ratio is generous to it; timed once per clip: it is ~20x slower than ours). Targets (issues 3 and 18): parse + FK >= 100k frames/s per core and
+>= 5x the ``bvh`` package; end to end >= 60k. The machine's load average is printed because
+timings on a shared machine move with it.
 
 MCAP write (issue 18: >= 80 % of raw mcap speed, one message per frame) is set against two runs of
-the ``mcap`` package's own ``Writer`` on the same protobuf payload bytes, chunk size and zstd
-compression: one ``add_message`` per frame (the toolkit's write path before issue 18, less its
-encoding), and "raw mcap", the same bytes in messages of one chunk each, the package's byte rate
-once no per-message work is left (compression, CRC and file writes).
+the ``mcap`` package's own ``Writer`` on the same protobuf payload bytes with the toolkit's chunk
+size and compression (lz4, :mod:`crossbfm.datasets.mcap_file`): one ``add_message`` per frame (the
+toolkit's write path before issue 18, less its encoding), and "raw mcap", the same bytes in
+messages of one chunk each, the package's byte rate once no per-message work is left
+(compression, CRC and file writes).
 
 End to end is the ingest stage's own clip unit (read, sha256, parse, FK, retargetability check,
 MCAP write). ``--before REV`` also runs the toolkit's steps of git revision ``REV`` (exported to a
 temporary folder, run by this same script in a subprocess, one after the other on this machine)
-and prints before / after side by side, with whether every clip's ``human.mcap`` is byte-identical.
+and prints before / after side by side, with whether every clip's ``human.mcap`` holds the same
+messages and is the same file.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import hashlib
 import io
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tarfile
@@ -47,15 +52,28 @@ from crossbfm.stages.ingest import MOTION_FILE, IngestParams, IngestStage
 LAFAN1_TOTAL_FRAMES = 496_672
 
 
-def _best(fn, repeat: int) -> tuple[float, float, object]:
-    """Best wall time, best CPU time of this process [s], and the result."""
-    wall, cpu, result = float("inf"), float("inf"), None
-    for _ in range(repeat):
-        start_wall, start_cpu = time.perf_counter(), time.process_time()
-        result = fn()
-        wall = min(wall, time.perf_counter() - start_wall)
-        cpu = min(cpu, time.process_time() - start_cpu)
-    return wall, cpu, result
+def _timed(fn) -> tuple[float, float, object]:
+    """Wall time and CPU time of this process [s] of one call, and its result."""
+    start_wall, start_cpu = time.perf_counter(), time.process_time()
+    result = fn()
+    return time.perf_counter() - start_wall, time.process_time() - start_cpu, result
+
+
+def _median_rounds(steps: dict, repeat: int) -> dict[str, tuple[float, float]]:
+    """``{step: (median wall time, median CPU time)}`` [s] over ``repeat`` rounds, each round
+    running every step once, in order."""
+    times = [[_timed(fn)[:2] for fn in steps.values()] for _ in range(repeat)]
+    return {step: tuple(statistics.median(t[i][k] for t in times) for k in (0, 1)) for i, step in enumerate(steps)}
+
+
+def _messages_sha256(path: Path) -> str:
+    """sha256 of every message's payload in file order: what a change of compression keeps."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as stream:
+        return hashlib.sha256(
+            b"".join(message.data for _, _, message in make_reader(stream).iter_messages())
+        ).hexdigest()
 
 
 def _bvh_package_parse(raw: bytes) -> np.ndarray:
@@ -75,19 +93,22 @@ def _frame_payloads(motion) -> list[bytes]:
     records, lengths = message_records(1, np.arange(count), np.arange(count), blocks)
     ends = np.cumsum(lengths)
     return [
-        records[end - n + MESSAGE_HEADER.itemsize : end] for end, n in zip(ends.tolist(), lengths.tolist(), strict=True)
+        bytes(records[end - n + MESSAGE_HEADER.itemsize : end])
+        for end, n in zip(ends.tolist(), lengths.tolist(), strict=True)
     ]
 
 
 def _mcap_package_write(path: Path, payloads: list[bytes], per_frame: bool) -> None:
-    """The ``mcap`` package's Writer on the same bytes: one message per frame, or one per chunk (raw)."""
+    """The ``mcap`` package's Writer on the same bytes, chunk size and compression: one message per
+    frame, or one per chunk (raw)."""
     from mcap.writer import CompressionType, Writer
 
     from crossbfm.datasets.human_mcap import HUMAN_FRAME
+    from crossbfm.datasets.mcap_file import COMPRESSION
     from crossbfm.datasets.mcap_io import DEFAULT_CHUNK_SIZE
 
     with open(path, "wb") as stream:
-        writer = Writer(stream, chunk_size=DEFAULT_CHUNK_SIZE, compression=CompressionType.ZSTD)
+        writer = Writer(stream, chunk_size=DEFAULT_CHUNK_SIZE, compression=CompressionType[COMPRESSION.upper()])
         writer.start(profile="crossbfm", library="crossbfm")
         schema = writer.register_schema(name=HUMAN_FRAME.full_name, encoding="protobuf", data=HUMAN_FRAME.schema_bytes)
         channel = writer.register_channel(topic="/human/motion", message_encoding="protobuf", schema_id=schema)
@@ -118,35 +139,38 @@ def run(folder: Path, repeat: int, with_peers: bool = True) -> dict:
     wall = dict.fromkeys(steps, 0.0)
     cpu = dict.fromkeys(steps, 0.0)
     frames = payload_bytes = 0
-    artifact_sha256 = {}
+    artifact_sha256, messages_sha256 = {}, {}
     params = IngestParams(source="lafan", lafan_dir=str(folder))
     with tempfile.TemporaryDirectory() as tmp:
         IngestStage._ingest_clip(params, files[0].stem, files[0], files[0].name, Path(tmp))  # warm-up: lazy imports
         for path in files:
             raw = path.read_bytes()
-            timings = {}
-            *timings["parse"], parsed = _best(lambda raw=raw, p=path: parse_bvh(raw, str(p)), repeat)
-            *timings["fk"], motion = _best(lambda b=parsed, p=path: bvh_to_motion(b, p.stem), repeat)
+            parsed = parse_bvh(raw, str(path))
+            motion = bvh_to_motion(parsed, path.stem)
             info = ClipInfo(
                 path.stem, "x", 1, 1, motion.fps, motion.num_frames, motion.duration_s, "lafan", path.name, ""
             )
-            target = Path(tmp) / "human.mcap"
-            *timings["mcap_write"], _ = _best(lambda m=motion, i=info, t=target: write_human_motion(t, m, i), repeat)
             unit_dir = Path(tmp) / path.stem
             unit_dir.mkdir()
-            *timings["ingest_unit"], _ = _best(
-                lambda p=path, d=unit_dir: IngestStage._ingest_clip(params, p.stem, p, p.name, d), repeat
-            )
-            artifact_sha256[path.stem] = hashlib.sha256((unit_dir / MOTION_FILE).read_bytes()).hexdigest()
+            steps = {
+                "parse": lambda raw=raw, p=path: parse_bvh(raw, str(p)),
+                "fk": lambda b=parsed, p=path: bvh_to_motion(b, p.stem),
+                "mcap_write": lambda m=motion, i=info, t=Path(tmp) / "human.mcap": write_human_motion(t, m, i),
+                "ingest_unit": lambda p=path, d=unit_dir: IngestStage._ingest_clip(params, p.stem, p, p.name, d),
+            }
             if with_peers:
                 payloads = _frame_payloads(motion)
-                for step, per_frame in (("mcap_package_per_frame", True), ("mcap_package_raw", False)):
-                    *timings[step], _ = _best(
-                        lambda p=payloads, f=per_frame, t=Path(tmp) / "peer.mcap": _mcap_package_write(t, p, f), repeat
-                    )
                 payload_bytes += sum(len(p) for p in payloads)
-                *timings["bvh_package_parse"], peer = _best(lambda raw=raw: _bvh_package_parse(raw), repeat)
+                peer_file = Path(tmp) / "peer.mcap"
+                steps["mcap_package_per_frame"] = lambda p=payloads, t=peer_file: _mcap_package_write(t, p, True)
+                steps["mcap_package_raw"] = lambda p=payloads, t=peer_file: _mcap_package_write(t, p, False)
+            timings = _median_rounds(steps, repeat)
+            if with_peers:  # one run: ~20x slower than ours, its noise changes no conclusion
+                *timings["bvh_package_parse"], peer = _timed(lambda raw=raw: _bvh_package_parse(raw))
                 assert np.allclose(peer, parsed.values), path  # both parsed the same numbers
+            artifact = unit_dir / MOTION_FILE
+            artifact_sha256[path.stem] = hashlib.sha256(artifact.read_bytes()).hexdigest()
+            messages_sha256[path.stem] = _messages_sha256(artifact)
             for step, (w, c) in timings.items():
                 wall[step] += w
                 cpu[step] += c
@@ -170,6 +194,7 @@ def run(folder: Path, repeat: int, with_peers: bool = True) -> dict:
         "frames_per_cpu_s": fps_cpu,
         "frames_per_wall_s": fps_wall,
         "artifact_sha256": artifact_sha256,
+        "messages_sha256": messages_sha256,
         "lafan1_full_ingest_s_on_2_cores": LAFAN1_TOTAL_FRAMES / (2 * fps_cpu["ingest_unit"]),
     }
     if with_peers:
@@ -209,7 +234,7 @@ def print_table(result: dict, before: dict | None = None) -> None:
     fps, fps_wall = result["frames_per_cpu_s"], result["frames_per_wall_s"]
     peer = fps["bvh_package_parse"]
     title = (
-        f"ingest on {result['clips']} LAFAN1 clips, {result['frames']} frames, one core, best of {result['repeat']} "
+        f"ingest on {result['clips']} LAFAN1 clips, {result['frames']} frames, one core, median of {result['repeat']} "
         f"(load avg {result['load_average_1min']:.1f} on {result['cpu_count']} cpus"
     )
     title += f"; before: {before['load_average_1min']:.1f})" if before else ")"
@@ -224,8 +249,8 @@ def print_table(result: dict, before: dict | None = None) -> None:
         ("crossbfm FK (Euler -> quats, Z-up world)", "fk"),
         ("crossbfm parse + FK", "parse_fk"),
         ("crossbfm MCAP write (one message per frame)", "mcap_write"),
-        ("mcap Writer, add_message per frame (peer)", "mcap_package_per_frame"),
-        ("mcap Writer, raw: one message per chunk (peer)", "mcap_package_raw"),
+        ("mcap Writer, add_message per frame, same chunks (peer)", "mcap_package_per_frame"),
+        ("mcap Writer, raw: one message per chunk, same chunks (peer)", "mcap_package_raw"),
         ("crossbfm parse + FK + MCAP", "parse_fk_mcap"),
         ("crossbfm ingest unit (read, sha256, parse, FK, MCAP)", "ingest_unit"),
         ("bvh 0.3 parse (peer)", "bvh_package_parse"),
@@ -245,8 +270,12 @@ def print_table(result: dict, before: dict | None = None) -> None:
         f"(target >= 0.8), crossbfm / per frame = {result['ratio_mcap_write_vs_mcap_per_frame']:.2f}"
     )
     if before:
-        same = sum(result["artifact_sha256"][c] == h for c, h in before["artifact_sha256"].items())
-        console.print(f"human.mcap byte-identical before / after: {same} of {len(before['artifact_sha256'])} clips")
+        same_files = sum(result["artifact_sha256"][c] == h for c, h in before["artifact_sha256"].items())
+        same_messages = sum(result["messages_sha256"][c] == h for c, h in before["messages_sha256"].items())
+        console.print(
+            f"human.mcap before / after, of {len(before['artifact_sha256'])} clips: same messages (every payload "
+            f"byte) {same_messages}, byte-identical files {same_files}"
+        )
     console.print(
         f"full LAFAN1 ({LAFAN1_TOTAL_FRAMES:,} frames) ingest units on 2 cores: "
         f"~{result['lafan1_full_ingest_s_on_2_cores']:.1f} s"
@@ -256,7 +285,7 @@ def print_table(result: dict, before: dict | None = None) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dir", type=Path, default=shared_dir() / "data" / "lafan1")
-    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--repeat", type=int, default=5, help="rounds per clip (each step's median is taken)")
     parser.add_argument("--before", metavar="REV", help="also run the toolkit steps of this git revision")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     parser.add_argument("--toolkit-only", action="store_true", help=argparse.SUPPRESS)  # the --before subprocess

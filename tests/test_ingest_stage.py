@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from crossbfm.datasets.bvh import load_bvh
 from crossbfm.datasets.catalog import clips_in_split, parse_clip_name, read_catalog, split_clips
@@ -17,7 +18,10 @@ from crossbfm.errors import ConfigError, InputError
 from crossbfm.pipeline.stage import StageContext, UnitRecord
 from crossbfm.stages.ingest import CATALOG_FILE, MOTION_FILE, IngestParams, IngestStage
 
-WALK4_HUMAN_MCAP_SHA256 = "3caac0efb87569653cd874a863e84c347b3a71b08f7cc6d57c95087b291964bf"
+WALK4_HUMAN_MCAP_SHA256 = "bf991fe045eb494f8a88a7424912c84e65133a80cbd7cddcb21c1b5591b4fc67"
+"""The whole file, lz4 chunks (zstd level 3 before issue 18 row 1: 3caac0ef...)."""
+WALK4_MESSAGES_SHA256 = "1d2c6428ac9e369f8c6ee30976e3e872978002cada233f375a009c5e463b26dc"
+"""Every message's payload in order: unchanged by the change of compression."""
 
 
 def _run_stage(params: IngestParams, workspace: Path) -> tuple[StageContext, dict[str, UnitRecord], Path, dict]:
@@ -95,9 +99,14 @@ def test_lafan_source_real_clip_and_time_range(tmp_path: Path, lafan_dir: Path):
     assert np.allclose(window.timestamps_s, np.arange(300, 360) / 30.0)
     with pytest.raises(InputError, match="no frames"):
         read_human_motion(path, start_s=1000.0, end_s=1001.0)
-    # the artifact's bytes as the toolkit wrote them before the issue-18 parser and FK (np.loadtxt,
-    # stacked quaternions): those changes kept every bit (numpy 2.3 on x86-64)
+    # the messages as the toolkit wrote them before the issue-18 parser and FK (np.loadtxt, stacked
+    # quaternions): those changes kept every bit (numpy 2.3 on x86-64); the file as lz4 chunks hold them
+    with open(path, "rb") as f:
+        payloads = b"".join(message.data for _, _, message in make_reader(f).iter_messages())
+    assert hashlib.sha256(payloads).hexdigest() == WALK4_MESSAGES_SHA256
     assert hashlib.sha256(path.read_bytes()).hexdigest() == WALK4_HUMAN_MCAP_SHA256
+    with open(path, "rb") as f:
+        assert {chunk.compression for chunk in make_reader(f).get_summary().chunk_indexes} == {"lz4"}
 
 
 def _bad_folder(tmp_path: Path, lafan_dir: Path) -> Path:

@@ -2,14 +2,23 @@
 
 The ``mcap`` package's :class:`mcap.writer.Writer` takes one message per call and spends about ten
 Python calls on each (record framing, index entry, statistics); for per-frame records that is most
-of a stage's write time. :class:`ChunkedMcapFile` writes the same file layout (header, zstd chunks,
+of a stage's write time. :class:`ChunkedMcapFile` writes the same file layout (header, lz4 chunks,
 a message index per channel after each chunk, schemas, channels, statistics, chunk / metadata /
 attachment indexes and summary offsets in the summary, CRCs) but takes a block of message records
 built with numpy (:func:`message_records`) and cuts it into chunks with array arithmetic. Every
 record other than messages and message indexes is serialized by ``mcap.records``, so the file is
 read by ``mcap``'s own reader (and Foxglove, ``mcap cat``) like one written by ``mcap.writer``.
 
-Deterministic: bytes depend only on the calls (no clock; fixed zstd level and chunk size).
+Deterministic: bytes depend only on the calls (no clock; fixed compression and chunk size).
+
+Compression: lz4 frames, as ``mcap.writer`` writes them for ``CompressionType.LZ4``
+(``lz4.frame.compress`` with its defaults). The per-frame records are float64 columns, which no
+fast codec shrinks much; on the 16 real LAFAN1 clips (``benchmarks/ingest.py``, 1 MiB chunks)
+zstd level 3 (this module's codec before) keeps 90.8 % of the bytes at ~40k frames / CPU s,
+zstd level 1 91.1 % at ~3x that, lz4 95.6 % at ~8x and decompresses ~5x faster than zstd. zstd
+cost more CPU than everything else in ingest together; lz4 costs 5 % more disk. Readers need the
+``lz4`` package (``mcap``'s reader, Foxglove and ``mcap cat`` decode lz4 chunks); files written
+with zstd chunks before still read.
 """
 
 from __future__ import annotations
@@ -20,8 +29,8 @@ from collections import defaultdict
 from collections.abc import Sequence
 from typing import BinaryIO
 
+import lz4.frame
 import numpy as np
-import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (
@@ -43,8 +52,8 @@ from mcap.records import (
 from crossbfm.datasets.mcap_schema import Block
 
 MAGIC = b"\x89MCAP0\r\n"
-ZSTD_LEVEL = 3
-"""zstd level of every chunk (the ``zstandard`` default, as ``mcap.writer`` uses)."""
+COMPRESSION = "lz4"
+"""Compression of every chunk (the module docstring says why)."""
 MESSAGE_HEADER = np.dtype(
     [("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log", "<u8"), ("publish", "<u8")]
 )
@@ -108,7 +117,6 @@ class ChunkedMcapFile:
     def __init__(self, stream: BinaryIO, *, chunk_size: int, profile: str, library: str) -> None:
         self._stream = stream
         self._chunk_size = chunk_size
-        self._compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
         self._chunk_indexes: list[ChunkIndex] = []
@@ -175,9 +183,9 @@ class ChunkedMcapFile:
         data = pieces[0] if len(pieces) == 1 else b"".join(pieces)
         times = np.concatenate([t for _, _, _, t in self._pending])
         offsets = np.cumsum(np.concatenate([[0]] + [n for _, _, n, _ in self._pending]))[:-1]
-        compressed = self._compressor.compress(data)
+        compressed = lz4.frame.compress(data)
         chunk = Chunk(
-            compression="zstd",
+            compression=COMPRESSION,
             data=compressed,
             message_start_time=int(times.min()),
             message_end_time=int(times.max()),

@@ -32,7 +32,11 @@ message per frame.
 Determinism: the same calls give byte-identical files. Nothing reads the clock (log/publish
 times come from the data; attachment times default to 0), the header's library string is fixed,
 messages are serialized with ``deterministic=True``, and chunking (``chunk_size`` bytes) and
-compression (zstd) are fixed. Files are written to a temporary name and renamed on close.
+compression (lz4, :mod:`crossbfm.datasets.mcap_file` says why) are fixed. Files are written to a
+temporary name and renamed on close.
+
+Integrity: every chunk carries the CRC-32 of its uncompressed records and the reader checks it
+for each chunk it reads (lz4, unlike zstd, decodes most damaged input without an error).
 
 Time ranges are half-open ``[start_ns, end_ns)`` in log time; the reader seeks through the
 MCAP chunk index, so a short range of a long file reads only the chunks it needs.
@@ -187,14 +191,15 @@ class McapReader:
         self._errors: tuple[type[BaseException], ...] = (
             McapError,
             DecodeError,
-            zstandard.ZstdError,
+            zstandard.ZstdError,  # files written before the toolkit's chunks were lz4
+            RuntimeError,  # lz4.frame: a frame it cannot decode
             struct.error,
             ValueError,
             EOFError,
             KeyError,
         )
         try:
-            self._reader = make_reader(self._file, decoder_factories=[DecoderFactory()])
+            self._reader = make_reader(self._file, validate_crcs=True, decoder_factories=[DecoderFactory()])
             self._summary = self._reader.get_summary()
         except self._errors as exc:
             self._file.close()

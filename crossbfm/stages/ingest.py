@@ -64,7 +64,7 @@ class IngestStage(Stage):
     name = "ingest"
     Params = IngestParams
     inputs = ()
-    libraries = ("numpy", "scipy", "pyarrow", "mcap", "mcap-protobuf-support", "protobuf")
+    libraries = ("numpy", "scipy", "pyarrow", "mcap", "mcap-protobuf-support", "protobuf", "lz4")
     # Out of unit keys: the filter and the folder only choose units (file contents enter through the
     # sha256 fingerprint), the split only reaches finalize, the corpus settings reach clip units
     # through the shared unit's fingerprint. Changing the split re-runs finalize alone.
