@@ -93,7 +93,7 @@ def _frame_payloads(motion) -> list[bytes]:
     records, lengths = message_records(1, np.arange(count), np.arange(count), blocks)
     ends = np.cumsum(lengths)
     return [
-        bytes(records[end - n + MESSAGE_HEADER.itemsize : end])
+        records[end - n + MESSAGE_HEADER.itemsize : end].tobytes()
         for end, n in zip(ends.tolist(), lengths.tolist(), strict=True)
     ]
 

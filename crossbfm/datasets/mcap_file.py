@@ -62,52 +62,51 @@ MESSAGE_HEADER = np.dtype(
 
 def message_records(
     channel_id: int, sequence: np.ndarray, log_time_ns: np.ndarray, blocks: Sequence[Block]
-) -> tuple[bytearray, np.ndarray]:
-    """MCAP message records of ``T`` messages, concatenated, and each record's length ``(T,)``.
+) -> tuple[np.ndarray, np.ndarray]:
+    """MCAP message records of ``T`` messages, concatenated as ``uint8``, and each record's length ``(T,)``.
 
     Message ``i``'s payload is the concatenation over ``blocks`` of ``cells[i][keep[i]]``
     (:func:`crossbfm.datasets.mcap_schema.encode_table`). Publish time = log time. The records
-    are written once, into one buffer: runs of messages that keep every byte (all but a few:
-    proto3 leaves out zero scalars) are copied block by block into a rectangle of it; only the
-    others go through a boolean gather.
+    are written once, into one buffer, a run of messages at a time: consecutive messages that keep
+    the same bytes of every block (proto3 leaves out zero scalars, a varint's length changes at
+    powers of 128: a handful of runs per clip) have records of one length, so the run is a
+    rectangle of the buffer, filled block by block with the columns its messages keep.
     """
     count = len(log_time_ns)
-    sizes = np.zeros(count, np.int64)
-    complete = np.ones(count, bool)
-    for cells, keep in blocks:
-        kept = np.broadcast_to(keep, (count, keep.shape[1]))
-        sizes += kept.sum(axis=1) * (cells.shape[1] if keep.shape[1] == 1 else 1)
-        complete &= kept.all(axis=1)
     header = np.empty(count, MESSAGE_HEADER)
+    columns = [header.view(np.uint8).reshape(count, -1)] + [cells for cells, _ in blocks]
+    keeps = [np.ones((1, MESSAGE_HEADER.itemsize), bool)] + [
+        np.broadcast_to(keep, (len(keep), cells.shape[1])) for cells, keep in blocks
+    ]
+    per_message = [keep for keep in keeps if len(keep) == count and count > 1]
+    if per_message:  # a run starts where any block's kept bytes change
+        layout = np.concatenate(per_message, axis=1)
+        edges = np.flatnonzero((layout[1:] != layout[:-1]).any(axis=1)) + 1
+    else:
+        edges = np.zeros(0, np.int64)
+    sizes = np.zeros(count, np.int64)
+    for keep in keeps[1:]:
+        sizes += keep.sum(axis=1)
+    lengths = sizes + MESSAGE_HEADER.itemsize
     header["opcode"] = Opcode.MESSAGE
-    header["length"] = sizes + MESSAGE_HEADER.itemsize - 9  # the record's body: after opcode and length
+    header["length"] = lengths - 9  # the record's body: after opcode and length
     header["channel"] = channel_id
     header["sequence"] = sequence
     header["log"] = log_time_ns
     header["publish"] = log_time_ns
-    columns = [header.view(np.uint8).reshape(count, -1)] + [cells for cells, _ in blocks]
-    keeps = [np.ones((1, 1), bool)] + [keep for _, keep in blocks]
-    lengths = sizes + MESSAGE_HEADER.itemsize
     starts = np.cumsum(lengths) - lengths
-    records = bytearray(int(lengths.sum()))
-    out = np.frombuffer(records, np.uint8)
-    edges = np.flatnonzero(np.diff(complete.astype(np.int8))) + 1  # runs of complete / incomplete messages
-    runs = zip(np.r_[0, edges].tolist(), np.r_[edges, count].tolist(), strict=True) if count else ()
-    for first, stop in runs:
-        begin, end = int(starts[first]), int(starts[stop - 1] + lengths[stop - 1])
-        if complete[first]:
-            rows = out[begin:end].reshape(stop - first, -1)
-            column = 0
-            for cells in columns:
-                rows[:, column : column + cells.shape[1]] = cells[first:stop]
-                column += cells.shape[1]
-        else:
-            run = [cells[first:stop] for cells in columns]
-            mask = [
-                np.broadcast_to(keep[first:stop] if len(keep) == count else keep, part.shape)
-                for part, keep in zip(run, keeps, strict=True)
-            ]
-            out[begin:end] = np.concatenate(run, axis=1)[np.concatenate(mask, axis=1)]
+    records = np.empty(int(lengths.sum()), np.uint8)
+    for first, stop in zip(np.r_[0, edges].tolist(), np.r_[edges, count].tolist(), strict=True):
+        if first == stop:  # no messages
+            continue
+        begin = int(starts[first])
+        rows = records[begin : begin + (stop - first) * int(lengths[first])].reshape(stop - first, -1)
+        column = 0
+        for cells, keep in zip(columns, keeps, strict=True):
+            kept = keep[first if len(keep) == count else 0]
+            width = int(kept.sum())
+            rows[:, column : column + width] = cells[first:stop] if width == len(kept) else cells[first:stop, kept]
+            column += width
     return records, lengths
 
 
@@ -157,7 +156,7 @@ class ChunkedMcapFile:
         self._write_record(channel)
         return channel.id
 
-    def add_messages(self, channel_id: int, records: bytes, lengths: np.ndarray, log_time_ns: np.ndarray) -> None:
+    def add_messages(self, channel_id: int, records: np.ndarray, lengths: np.ndarray, log_time_ns: np.ndarray) -> None:
         """Append message records (:func:`message_records`), starting a new chunk past ``chunk_size`` bytes."""
         self._message_counts[channel_id] += len(lengths)
         ends = np.cumsum(lengths)
