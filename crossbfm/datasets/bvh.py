@@ -18,9 +18,11 @@ Every problem raises :class:`crossbfm.errors.InputError` naming ``file:line``.
 
 from __future__ import annotations
 
+import itertools
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -71,10 +73,14 @@ class BvhFile:
         fps = 1.0 / self.frame_time_s
         return float(round(fps)) if abs(fps - round(fps)) < 0.01 else fps
 
+    @cached_property
+    def _column_starts(self) -> tuple[int, ...]:
+        """First column of ``values`` of every joint, then the column count."""
+        return tuple(itertools.accumulate((len(c) for c in self.channels), initial=0))
+
     def channel_columns(self, joint: int) -> range:
         """Columns of ``values`` that belong to ``joint``."""
-        start = sum(len(c) for c in self.channels[:joint])
-        return range(start, start + len(self.channels[joint]))
+        return range(self._column_starts[joint], self._column_starts[joint + 1])
 
 
 class _Tokens:
@@ -189,11 +195,13 @@ def parse_bvh(data: bytes, source: str = "<bytes>") -> BvhFile:
     tokens = _Tokens(source, data[: match.start()].decode("utf-8", errors="replace"))
     names, parents, offsets, channels, end_sites = _parse_hierarchy(tokens)
     motion_line = data.count(b"\n", 0, match.start()) + 1
-    rest = data[match.end() :].split(b"\n", 3)
-    if len(rest) < 4:
-        raise InputError(f"{source}:{motion_line}: truncated after MOTION (needs Frames:, Frame Time: and data)")
-    frames_text = _header_value(source, rest[1], motion_line + 1, "Frames:")
-    frame_time_text = _header_value(source, rest[2], motion_line + 2, "Frame Time:")
+    line_ends = []  # of the MOTION, Frames: and Frame Time: lines
+    for _ in range(3):
+        line_ends.append(data.find(b"\n", line_ends[-1] + 1 if line_ends else match.end()))
+        if line_ends[-1] < 0:
+            raise InputError(f"{source}:{motion_line}: truncated after MOTION (needs Frames:, Frame Time: and data)")
+    frames_text = _header_value(source, data[line_ends[0] + 1 : line_ends[1]], motion_line + 1, "Frames:")
+    frame_time_text = _header_value(source, data[line_ends[1] + 1 : line_ends[2]], motion_line + 2, "Frame Time:")
     if not _DIGITS_RE.fullmatch(frames_text) or int(frames_text) == 0:
         raise InputError(f"{source}:{motion_line + 1}: Frames must be a positive integer, found {frames_text!r}")
     try:
@@ -203,7 +211,8 @@ def parse_bvh(data: bytes, source: str = "<bytes>") -> BvhFile:
     if not (np.isfinite(frame_time_s) and frame_time_s > 0):
         raise InputError(f"{source}:{motion_line + 2}: Frame Time must be a positive number, found {frame_time_text!r}")
     num_channels = sum(len(c) for c in channels)
-    values = _parse_motion(source, rest[3], motion_line + 3, int(frames_text), num_channels)
+    motion = memoryview(data)[line_ends[2] + 1 :]  # the frame lines, not copied
+    values = _parse_motion(source, motion, motion_line + 3, int(frames_text), num_channels)
     return BvhFile(
         source=source,
         joint_names=tuple(names),
@@ -216,7 +225,7 @@ def parse_bvh(data: bytes, source: str = "<bytes>") -> BvhFile:
     )
 
 
-def _parse_motion(source: str, data: bytes, first_line: int, num_frames: int, num_channels: int) -> np.ndarray:
+def _parse_motion(source: str, data: memoryview, first_line: int, num_frames: int, num_channels: int) -> np.ndarray:
     """``(T, C)`` values of the motion lines; ``first_line`` is the file line of ``data[0]``.
 
     Fast path: :func:`_motion_table`. Anything unexpected goes to :func:`_diagnose`, which finds
@@ -226,19 +235,19 @@ def _parse_motion(source: str, data: bytes, first_line: int, num_frames: int, nu
         raise InputError(f"{source}:{first_line}: the hierarchy declares no channels")
     values = _motion_table(data, num_channels)
     if values is None or values.shape != (num_frames, num_channels):
-        _diagnose(source, data, first_line, num_frames, num_channels)
+        _diagnose(source, bytes(data), first_line, num_frames, num_channels)
         raise InputError(
             f"{source}:{first_line}: motion values could not be parsed as {num_channels} numbers per frame"
         )
     finite = np.isfinite(values)
     if not finite.all():
         row, col = np.argwhere(~finite)[0]
-        line = first_line + _row_line_offsets(data)[row]
+        line = first_line + _row_line_offsets(bytes(data))[row]
         raise InputError(f"{source}:{line}: frame {row} value {col} is {values[row, col]} (NaN/inf)")
     return values
 
 
-def _motion_table(data: bytes, num_channels: int) -> np.ndarray | None:
+def _motion_table(data: memoryview, num_channels: int) -> np.ndarray | None:
     """``(rows, num_channels)`` numbers of whitespace-separated text, or ``None`` if it is not such a table.
 
     Tokens are found with numpy: one starts where a byte above ``' '`` follows one at or below it.
@@ -256,7 +265,7 @@ def _motion_table(data: bytes, num_channels: int) -> np.ndarray | None:
     starts = np.flatnonzero(in_token[1:] > in_token[:-1]) + 1
     if len(text) and in_token[0]:
         starts = np.concatenate([[0], starts])
-    if len(starts) == 0 or data[: starts[0]].strip():  # nothing, or stray bytes before the first token
+    if len(starts) == 0 or bytes(data[: starts[0]]).strip():  # nothing, or stray bytes before the first token
         return None
     per_line = np.diff(np.concatenate([[0], np.searchsorted(starts, np.flatnonzero(text == 10)), [len(starts)]]))
     if np.any(per_line[per_line > 0] != num_channels):
@@ -336,7 +345,8 @@ def bvh_to_motion(bvh: BvhFile, clip: str, *, length_scale_m: float = 0.01, up_a
         cols = [[bvh.channel_columns(j)[bvh.channels[j].index(name)] for j in joints] for name in rotation_names]
         # (k, J, T) radians, one contiguous plane per rotation channel; the product np.deg2rad computes
         # (same bits), without its slower loop
-        angles = values_ct[cols] * (np.pi / 180.0)
+        angles = values_ct[cols]
+        angles *= np.pi / 180.0
         axes_w = np.array([to_world[:, ROTATION_CHANNELS.index(name)] / length_scale_m for name in rotation_names])
         for component, plane in enumerate(quat_planes_from_intrinsic_axes(angles, axes_w)):
             local_planes[joints, component] = 0.0 if plane is None else plane
