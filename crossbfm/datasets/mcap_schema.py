@@ -115,7 +115,6 @@ class MessageType:
 
 _FIXED_WIRE = {"double": (1, "<f8"), "float": (5, "<f4")}  # wire type, little-endian dtype
 _VARINT_KINDS = ("int64", "int32", "uint32", "uint64", "bool")
-_VARINT_BYTES = 10  # a 64-bit value in 7-bit groups
 
 
 def _varint(value: int) -> bytes:
@@ -129,13 +128,15 @@ def _varint(value: int) -> bytes:
 
 
 def _varint_columns(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Varint bytes of ``(T,)`` integers as ``(T, 10)`` uint8 cells and the ``(T, 10)`` bytes in use."""
+    """Varint bytes of ``(T,)`` integers as ``(T, w)`` uint8 cells and the ``(T, w)`` bytes in use;
+    ``w`` is the length of the longest (at most 10: a 64-bit value in 7-bit groups)."""
     raw = values.astype(np.int64).view(np.uint64)[:, None]  # negative: 64-bit two's complement
-    shifts = np.arange(_VARINT_BYTES, dtype=np.uint64) * np.uint64(7)
-    groups = (raw >> shifts) & np.uint64(0x7F)
-    used = np.maximum(1, ((raw >> shifts) != 0).sum(axis=1, keepdims=True))  # bytes per value
-    index = np.arange(_VARINT_BYTES)[None, :]
-    cells = (groups | np.where(index < used - 1, np.uint64(0x80), np.uint64(0))).astype(np.uint8)
+    width = max(1, -(-int(raw.max(initial=0)).bit_length() // 7))
+    shifts = np.arange(width, dtype=np.uint64) * np.uint64(7)
+    groups = raw >> shifts
+    used = np.maximum(1, (groups != 0).sum(axis=1, keepdims=True))  # bytes per value
+    index = np.arange(width)[None, :]
+    cells = ((groups & np.uint64(0x7F)) | np.where(index < used - 1, np.uint64(0x80), np.uint64(0))).astype(np.uint8)
     return cells, index < used
 
 
