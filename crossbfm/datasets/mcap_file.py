@@ -6,8 +6,10 @@ of a stage's write time. :class:`ChunkedMcapFile` writes the same file layout (h
 a message index per channel after each chunk, schemas, channels, statistics, chunk / metadata /
 attachment indexes and summary offsets in the summary, CRCs) but takes a block of message records
 built with numpy (:func:`message_records`) and cuts it into chunks with array arithmetic. Every
-record other than messages and message indexes is serialized by ``mcap.records``, so the file is
-read by ``mcap``'s own reader (and Foxglove, ``mcap cat``) like one written by ``mcap.writer``.
+record other than messages, message indexes and chunks (framed here field for field as
+``mcap.records.Chunk`` frames them, so the compressed bytes go to the stream without being copied
+through a record builder) is serialized by ``mcap.records``, so the file is read by ``mcap``'s own
+reader (and Foxglove, ``mcap cat``) like one written by ``mcap.writer``.
 
 Deterministic: bytes depend only on the calls (no clock; fixed compression and chunk size).
 
@@ -37,7 +39,6 @@ from mcap.records import (
     Attachment,
     AttachmentIndex,
     Channel,
-    Chunk,
     ChunkIndex,
     DataEnd,
     Footer,
@@ -183,15 +184,15 @@ class ChunkedMcapFile:
         times = np.concatenate([t for _, _, _, t in self._pending])
         offsets = np.cumsum(np.concatenate([[0]] + [n for _, _, n, _ in self._pending]))[:-1]
         compressed = lz4.frame.compress(data)
-        chunk = Chunk(
-            compression=COMPRESSION,
-            data=compressed,
-            message_start_time=int(times.min()),
-            message_end_time=int(times.max()),
-            uncompressed_crc=zlib.crc32(data),
-            uncompressed_size=len(data),
-        )
-        chunk_offset, chunk_length = self._write_record(chunk)
+        start_time, end_time = int(times.min()), int(times.max())
+        # the Chunk record as mcap.records.Chunk.write frames it, with its compressed bytes written
+        # straight to the stream rather than copied through a RecordBuilder
+        compression = COMPRESSION.encode()
+        fields = struct.pack("<QQQII", start_time, end_time, len(data), zlib.crc32(data), len(compression))
+        fields += compression + struct.pack("<Q", len(compressed))
+        chunk_offset = self._stream.tell()
+        self._stream.write(struct.pack("<BQ", Opcode.CHUNK, len(fields) + len(compressed)) + fields)
+        self._stream.write(compressed)
         index_start = self._stream.tell()
         channels = np.concatenate([np.full(len(n), c) for c, _, n, _ in self._pending])
         index_offsets = {}
@@ -204,18 +205,18 @@ class ChunkedMcapFile:
             )
         self._chunk_indexes.append(
             ChunkIndex(
-                message_start_time=chunk.message_start_time,
-                message_end_time=chunk.message_end_time,
+                message_start_time=start_time,
+                message_end_time=end_time,
                 chunk_start_offset=chunk_offset,
-                chunk_length=chunk_length,
+                chunk_length=index_start - chunk_offset,
                 message_index_offsets=index_offsets,
                 message_index_length=self._stream.tell() - index_start,
-                compression=chunk.compression,
+                compression=COMPRESSION,
                 compressed_size=len(compressed),
-                uncompressed_size=chunk.uncompressed_size,
+                uncompressed_size=len(data),
             )
         )
-        self._times.append((chunk.message_start_time, chunk.message_end_time))
+        self._times.append((start_time, end_time))
         self._pending, self._pending_size = [], 0
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
