@@ -167,7 +167,8 @@ def test_fast_row_encoder_matches_protobuf_serializer():
         reference = kinds.make(**{k: v[i] for k, v in arrays.items()}).SerializeToString(deterministic=True)
         message = b"".join(cells[i][np.broadcast_to(keep, cells.shape)[i]].tobytes() for cells, keep in blocks)
         assert message == reference, i
-        assert records[offsets[i] + 31 : offsets[i + 1]].tobytes() == reference, i  # the MCAP record holds the same bytes
+        record = records[offsets[i] : offsets[i + 1]].tobytes()
+        assert record[31:] == reference, i  # the MCAP record holds the same bytes
     assert encode_table(LATENT, 1, {"robot": np.array(["g1"])}) is None  # strings take the protobuf path
 
 

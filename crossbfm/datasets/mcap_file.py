@@ -14,13 +14,15 @@ reader (and Foxglove, ``mcap cat``) like one written by ``mcap.writer``.
 Deterministic: bytes depend only on the calls (no clock; fixed compression and chunk size).
 
 Compression: lz4 frames, as ``mcap.writer`` writes them for ``CompressionType.LZ4``
-(``lz4.frame.compress`` with its defaults). The per-frame records are float64 columns, which no
-fast codec shrinks much; on the 16 real LAFAN1 clips (``benchmarks/ingest.py``, 1 MiB chunks)
-zstd level 3 (this module's codec before) keeps 90.8 % of the bytes at ~40k frames / CPU s,
-zstd level 1 91.1 % at ~3x that, lz4 95.6 % at ~8x and decompresses ~5x faster than zstd. zstd
-cost more CPU than everything else in ingest together; lz4 costs 5 % more disk. Readers need the
-``lz4`` package (``mcap``'s reader, Foxglove and ``mcap cat`` decode lz4 chunks); files written
-with zstd chunks before still read.
+(``lz4.frame.compress`` with its defaults), in 1 MiB chunks (``mcap_io``'s default). The per-frame records are float64
+columns, which no fast codec shrinks much. ``benchmarks/mcap_compression.py`` on the 16 real
+LAFAN1 clips' chunks (load 7 on 2 cores, frames per CPU s): zstd level 3 (this module's codec
+before) keeps 90.8 % of the bytes and compresses 30k frames/s, zstd level 1 91.1 % at 92k, zstd
+level -1 94.8 % at 161k, lz4 95.6 % at 393k, and lz4 decompresses 2.1M against zstd's 0.2-0.3M.
+zstd level 1 would still cost half the CPU of parse and FK together (48k frames/s there), lz4 an
+eighth, for 5 % more disk. 256 KiB or 4 MiB chunks are no faster. Readers need the ``lz4`` package
+(``mcap``'s reader, Foxglove and ``mcap cat`` decode lz4 chunks); files written with zstd chunks
+before still read.
 """
 
 from __future__ import annotations
