@@ -27,6 +27,7 @@ before still read.
 
 from __future__ import annotations
 
+import itertools
 import struct
 import zlib
 from collections import defaultdict
@@ -77,39 +78,40 @@ def message_records(
     """
     count = len(log_time_ns)
     header = np.empty(count, MESSAGE_HEADER)
-    columns = [header.view(np.uint8).reshape(count, -1)] + [cells for cells, _ in blocks]
-    keeps = [np.ones((1, MESSAGE_HEADER.itemsize), bool)] + [
-        np.broadcast_to(keep, (len(keep), cells.shape[1])) for cells, keep in blocks
-    ]
-    per_message = [keep for keep in keeps if len(keep) == count and count > 1]
-    if per_message:  # a run starts where any block's kept bytes change
-        layout = np.concatenate(per_message, axis=1)
-        edges = np.flatnonzero((layout[1:] != layout[:-1]).any(axis=1)) + 1
-    else:
-        edges = np.zeros(0, np.int64)
-    sizes = np.zeros(count, np.int64)
-    for keep in keeps[1:]:
-        sizes += keep.sum(axis=1)
-    lengths = sizes + MESSAGE_HEADER.itemsize
+    parts = [(header.view(np.uint8).reshape(count, -1), np.ones((1, 1), bool)), *blocks]
+    varying = [keep for _, keep in parts if len(keep) == count and count > 1]  # kept bytes per message
+    layout = np.concatenate([*varying, np.zeros((count, 0), bool)], axis=1)
+    edges = np.flatnonzero((layout[1:] != layout[:-1]).any(axis=1)) + 1  # where the kept bytes change
+    bounds = [0, *edges.tolist(), count] if count else [0]
+    runs = []  # (first, stop, [(cells, kept columns: (w,) bool row, or None for all, kept width)])
+    for first, stop in itertools.pairwise(bounds):
+        kept = []
+        for cells, keep in parts:
+            row = keep[first if len(keep) == count else 0]
+            if len(row) == 1:  # the whole block or none of it
+                if row[0]:
+                    kept.append((cells, None, cells.shape[1]))
+            else:
+                width = int(np.count_nonzero(row))
+                kept.append((cells, None if width == len(row) else row, width))
+        runs.append((first, stop, kept))
+    run_lengths = [sum(width for _, _, width in kept) for _, _, kept in runs]
+    lengths = np.repeat(np.array(run_lengths, np.int64), [stop - first for first, stop, _ in runs])
     header["opcode"] = Opcode.MESSAGE
     header["length"] = lengths - 9  # the record's body: after opcode and length
     header["channel"] = channel_id
     header["sequence"] = sequence
     header["log"] = log_time_ns
     header["publish"] = log_time_ns
-    starts = np.cumsum(lengths) - lengths
     records = np.empty(int(lengths.sum()), np.uint8)
-    for first, stop in zip(np.r_[0, edges].tolist(), np.r_[edges, count].tolist(), strict=True):
-        if first == stop:  # no messages
-            continue
-        begin = int(starts[first])
-        rows = records[begin : begin + (stop - first) * int(lengths[first])].reshape(stop - first, -1)
+    begin = 0
+    for (first, stop, kept), length in zip(runs, run_lengths, strict=True):
+        rows = records[begin : begin + (stop - first) * length].reshape(stop - first, length)
         column = 0
-        for cells, keep in zip(columns, keeps, strict=True):
-            kept = keep[first if len(keep) == count else 0]
-            width = int(kept.sum())
-            rows[:, column : column + width] = cells[first:stop] if width == len(kept) else cells[first:stop, kept]
+        for cells, columns, width in kept:
+            rows[:, column : column + width] = cells[first:stop] if columns is None else cells[first:stop, columns]
             column += width
+        begin += (stop - first) * length
     return records, lengths
 
 
