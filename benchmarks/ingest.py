@@ -152,7 +152,7 @@ def run(folder: Path, repeat: int, with_peers: bool = True) -> dict:
             )
             unit_dir = Path(tmp) / path.stem
             unit_dir.mkdir()
-            steps = {
+            clip_steps = {
                 "parse": lambda raw=raw, p=path: parse_bvh(raw, str(p)),
                 "fk": lambda b=parsed, p=path: bvh_to_motion(b, p.stem),
                 "mcap_write": lambda m=motion, i=info, t=Path(tmp) / "human.mcap": write_human_motion(t, m, i),
@@ -162,9 +162,9 @@ def run(folder: Path, repeat: int, with_peers: bool = True) -> dict:
                 payloads = _frame_payloads(motion)
                 payload_bytes += sum(len(p) for p in payloads)
                 peer_file = Path(tmp) / "peer.mcap"
-                steps["mcap_package_per_frame"] = lambda p=payloads, t=peer_file: _mcap_package_write(t, p, True)
-                steps["mcap_package_raw"] = lambda p=payloads, t=peer_file: _mcap_package_write(t, p, False)
-            timings = _median_rounds(steps, repeat)
+                clip_steps["mcap_package_per_frame"] = lambda p=payloads, t=peer_file: _mcap_package_write(t, p, True)
+                clip_steps["mcap_package_raw"] = lambda p=payloads, t=peer_file: _mcap_package_write(t, p, False)
+            timings = _median_rounds(clip_steps, repeat)
             if with_peers:  # one run: ~20x slower than ours, its noise changes no conclusion
                 *timings["bvh_package_parse"], peer = _timed(lambda raw=raw: _bvh_package_parse(raw))
                 assert np.allclose(peer, parsed.values), path  # both parsed the same numbers
