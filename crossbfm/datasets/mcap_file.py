@@ -183,10 +183,14 @@ class ChunkedMcapFile:
     def _finish_chunk(self) -> None:
         if not self._pending:
             return
-        pieces = [records for _, records, _, _ in self._pending]
-        data = pieces[0] if len(pieces) == 1 else b"".join(pieces)
-        times = np.concatenate([t for _, _, _, t in self._pending])
-        offsets = np.cumsum(np.concatenate([[0]] + [n for _, _, n, _ in self._pending]))[:-1]
+        channel_ids = [channel_id for channel_id, _, _, _ in self._pending]
+        if len(self._pending) == 1:  # the usual chunk: one piece of one add_messages call
+            _, data, lengths, times = self._pending[0]
+        else:
+            data = b"".join(records for _, records, _, _ in self._pending)
+            lengths = np.concatenate([n for _, _, n, _ in self._pending])
+            times = np.concatenate([t for _, _, _, t in self._pending])
+        offsets = np.cumsum(lengths) - lengths
         compressed = lz4.frame.compress(data)
         start_time, end_time = int(times.min()), int(times.max())
         # the Chunk record as mcap.records.Chunk.write frames it, with its compressed bytes written
@@ -198,11 +202,14 @@ class ChunkedMcapFile:
         self._stream.write(struct.pack("<BQ", Opcode.CHUNK, len(fields) + len(compressed)) + fields)
         self._stream.write(compressed)
         index_start = self._stream.tell()
-        channels = np.concatenate([np.full(len(n), c) for c, _, n, _ in self._pending])
+        if len(set(channel_ids)) == 1:
+            messages_of = {channel_ids[0]: slice(None)}
+        else:
+            channels = np.repeat(channel_ids, [len(n) for _, _, n, _ in self._pending])
+            messages_of = {c: channels == c for c in dict.fromkeys(channel_ids)}  # first-seen order
         index_offsets = {}
-        for channel_id in dict.fromkeys(c for c, _, _, _ in self._pending):  # first-seen order
-            chosen = channels == channel_id
-            entries = np.stack([times[chosen], offsets[chosen]], axis=1).astype("<u8").tobytes()
+        for channel_id, chosen in messages_of.items():
+            entries = np.column_stack((times[chosen], offsets[chosen])).astype("<u8").tobytes()
             index_offsets[channel_id] = self._stream.tell()
             self._stream.write(
                 struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(entries), channel_id, len(entries)) + entries
