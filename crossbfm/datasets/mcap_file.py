@@ -2,33 +2,46 @@
 
 The ``mcap`` package's :class:`mcap.writer.Writer` takes one message per call and spends about ten
 Python calls on each (record framing, index entry, statistics); for per-frame records that is most
-of a stage's write time. :class:`ChunkedMcapFile` writes the same file layout (header, zstd chunks,
+of a stage's write time. :class:`ChunkedMcapFile` writes the same file layout (header, lz4 chunks,
 a message index per channel after each chunk, schemas, channels, statistics, chunk / metadata /
 attachment indexes and summary offsets in the summary, CRCs) but takes a block of message records
 built with numpy (:func:`message_records`) and cuts it into chunks with array arithmetic. Every
-record other than messages and message indexes is serialized by ``mcap.records``, so the file is
-read by ``mcap``'s own reader (and Foxglove, ``mcap cat``) like one written by ``mcap.writer``.
+record other than messages, message indexes and chunks (framed here field for field as
+``mcap.records.Chunk`` frames them, so the compressed bytes go to the stream without being copied
+through a record builder) is serialized by ``mcap.records``, so the file is read by ``mcap``'s own
+reader (and Foxglove, ``mcap cat``) like one written by ``mcap.writer``.
 
-Deterministic: bytes depend only on the calls (no clock; fixed zstd level and chunk size).
+Deterministic: bytes depend only on the calls (no clock; fixed compression and chunk size).
+
+Compression: lz4 frames, as ``mcap.writer`` writes them for ``CompressionType.LZ4``
+(``lz4.frame.compress`` with its defaults), in 1 MiB chunks (``mcap_io``'s default). The per-frame records are float64
+columns, which no fast codec shrinks much. ``benchmarks/mcap_compression.py`` on the 16 real
+LAFAN1 clips' chunks (load 7 on 2 cores, frames per CPU s): zstd level 3 (this module's codec
+before) keeps 90.8 % of the bytes and compresses 30k frames/s, zstd level 1 91.1 % at 92k, zstd
+level -1 94.8 % at 161k, lz4 95.6 % at 393k, and lz4 decompresses 2.1M against zstd's 0.2-0.3M.
+zstd level 1 would still cost half the CPU of parse and FK together (48k frames/s there), lz4 an
+eighth, for 5 % more disk. 256 KiB or 4 MiB chunks are no faster. Readers need the ``lz4`` package
+(``mcap``'s reader, Foxglove and ``mcap cat`` decode lz4 chunks); files written with zstd chunks
+before still read.
 """
 
 from __future__ import annotations
 
+import itertools
 import struct
 import zlib
 from collections import defaultdict
 from collections.abc import Sequence
 from typing import BinaryIO
 
+import lz4.frame
 import numpy as np
-import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (
     Attachment,
     AttachmentIndex,
     Channel,
-    Chunk,
     ChunkIndex,
     DataEnd,
     Footer,
@@ -43,8 +56,8 @@ from mcap.records import (
 from crossbfm.datasets.mcap_schema import Block
 
 MAGIC = b"\x89MCAP0\r\n"
-ZSTD_LEVEL = 3
-"""zstd level of every chunk (the ``zstandard`` default, as ``mcap.writer`` uses)."""
+COMPRESSION = "lz4"
+"""Compression of every chunk (the module docstring says why)."""
 MESSAGE_HEADER = np.dtype(
     [("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log", "<u8"), ("publish", "<u8")]
 )
@@ -53,43 +66,53 @@ MESSAGE_HEADER = np.dtype(
 
 def message_records(
     channel_id: int, sequence: np.ndarray, log_time_ns: np.ndarray, blocks: Sequence[Block]
-) -> tuple[bytes, np.ndarray]:
-    """MCAP message records of ``T`` messages, concatenated, and each record's length ``(T,)``.
+) -> tuple[np.ndarray, np.ndarray]:
+    """MCAP message records of ``T`` messages, concatenated as ``uint8``, and each record's length ``(T,)``.
 
     Message ``i``'s payload is the concatenation over ``blocks`` of ``cells[i][keep[i]]``
-    (:func:`crossbfm.datasets.mcap_schema.encode_table`). Publish time = log time. Runs of
-    messages that keep every byte (all but a few: proto3 leaves out zero scalars) are copied as
-    one rectangle; only the others go through a boolean gather.
+    (:func:`crossbfm.datasets.mcap_schema.encode_table`). Publish time = log time. The records
+    are written once, into one buffer, a run of messages at a time: consecutive messages that keep
+    the same bytes of every block (proto3 leaves out zero scalars, a varint's length changes at
+    powers of 128: a handful of runs per clip) have records of one length, so the run is a
+    rectangle of the buffer, filled block by block with the columns its messages keep.
     """
     count = len(log_time_ns)
-    sizes = np.zeros(count, np.int64)
-    complete = np.ones(count, bool)
-    for cells, keep in blocks:
-        kept = np.broadcast_to(keep, (count, keep.shape[1]))
-        sizes += kept.sum(axis=1) * (cells.shape[1] if keep.shape[1] == 1 else 1)
-        complete &= kept.all(axis=1)
     header = np.empty(count, MESSAGE_HEADER)
+    parts = [(header.view(np.uint8).reshape(count, -1), np.ones((1, 1), bool)), *blocks]
+    varying = [keep for _, keep in parts if len(keep) == count and count > 1]  # kept bytes per message
+    layout = np.concatenate([*varying, np.zeros((count, 0), bool)], axis=1)
+    edges = np.flatnonzero((layout[1:] != layout[:-1]).any(axis=1)) + 1  # where the kept bytes change
+    bounds = [0, *edges.tolist(), count] if count else [0]
+    runs = []  # (first, stop, [(cells, kept columns: (w,) bool row, or None for all, kept width)])
+    for first, stop in itertools.pairwise(bounds):
+        kept = []
+        for cells, keep in parts:
+            row = keep[first if len(keep) == count else 0]
+            if len(row) == 1:  # the whole block or none of it
+                if row[0]:
+                    kept.append((cells, None, cells.shape[1]))
+            else:
+                width = int(np.count_nonzero(row))
+                kept.append((cells, None if width == len(row) else row, width))
+        runs.append((first, stop, kept))
+    run_lengths = [sum(width for _, _, width in kept) for _, _, kept in runs]
+    lengths = np.repeat(np.array(run_lengths, np.int64), [stop - first for first, stop, _ in runs])
     header["opcode"] = Opcode.MESSAGE
-    header["length"] = sizes + MESSAGE_HEADER.itemsize - 9  # the record's body: after opcode and length
+    header["length"] = lengths - 9  # the record's body: after opcode and length
     header["channel"] = channel_id
     header["sequence"] = sequence
     header["log"] = log_time_ns
     header["publish"] = log_time_ns
-    table = np.concatenate([header.view(np.uint8).reshape(count, -1)] + [cells for cells, _ in blocks], axis=1)
-    # boundaries of runs of complete / incomplete messages
-    edges = np.flatnonzero(np.diff(complete.astype(np.int8))) + 1
-    pieces = []
-    for start, stop in zip(np.r_[0, edges], np.r_[edges, count], strict=True):
-        if complete[start]:
-            pieces.append(table[start:stop].tobytes())
-        else:
-            mask = [np.ones((stop - start, MESSAGE_HEADER.itemsize), bool)]
-            mask += [
-                np.broadcast_to(keep[start:stop] if len(keep) == count else keep, (stop - start, cells.shape[1]))
-                for cells, keep in blocks
-            ]
-            pieces.append(table[start:stop][np.concatenate(mask, axis=1)].tobytes())
-    return b"".join(pieces), sizes + MESSAGE_HEADER.itemsize
+    records = np.empty(int(lengths.sum()), np.uint8)
+    begin = 0
+    for (first, stop, kept), length in zip(runs, run_lengths, strict=True):
+        rows = records[begin : begin + (stop - first) * length].reshape(stop - first, length)
+        column = 0
+        for cells, columns, width in kept:
+            rows[:, column : column + width] = cells[first:stop] if columns is None else cells[first:stop, columns]
+            column += width
+        begin += (stop - first) * length
+    return records, lengths
 
 
 class ChunkedMcapFile:
@@ -98,7 +121,6 @@ class ChunkedMcapFile:
     def __init__(self, stream: BinaryIO, *, chunk_size: int, profile: str, library: str) -> None:
         self._stream = stream
         self._chunk_size = chunk_size
-        self._compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
         self._chunk_indexes: list[ChunkIndex] = []
@@ -139,7 +161,7 @@ class ChunkedMcapFile:
         self._write_record(channel)
         return channel.id
 
-    def add_messages(self, channel_id: int, records: bytes, lengths: np.ndarray, log_time_ns: np.ndarray) -> None:
+    def add_messages(self, channel_id: int, records: np.ndarray, lengths: np.ndarray, log_time_ns: np.ndarray) -> None:
         """Append message records (:func:`message_records`), starting a new chunk past ``chunk_size`` bytes."""
         self._message_counts[channel_id] += len(lengths)
         ends = np.cumsum(lengths)
@@ -161,44 +183,51 @@ class ChunkedMcapFile:
     def _finish_chunk(self) -> None:
         if not self._pending:
             return
-        pieces = [records for _, records, _, _ in self._pending]
-        data = pieces[0] if len(pieces) == 1 else b"".join(pieces)
-        times = np.concatenate([t for _, _, _, t in self._pending])
-        offsets = np.cumsum(np.concatenate([[0]] + [n for _, _, n, _ in self._pending]))[:-1]
-        compressed = self._compressor.compress(data)
-        chunk = Chunk(
-            compression="zstd",
-            data=compressed,
-            message_start_time=int(times.min()),
-            message_end_time=int(times.max()),
-            uncompressed_crc=zlib.crc32(data),
-            uncompressed_size=len(data),
-        )
-        chunk_offset, chunk_length = self._write_record(chunk)
+        channel_ids = [channel_id for channel_id, _, _, _ in self._pending]
+        if len(self._pending) == 1:  # the usual chunk: one piece of one add_messages call
+            _, data, lengths, times = self._pending[0]
+        else:
+            data = b"".join(records for _, records, _, _ in self._pending)
+            lengths = np.concatenate([n for _, _, n, _ in self._pending])
+            times = np.concatenate([t for _, _, _, t in self._pending])
+        offsets = np.cumsum(lengths) - lengths
+        compressed = lz4.frame.compress(data)
+        start_time, end_time = int(times.min()), int(times.max())
+        # the Chunk record as mcap.records.Chunk.write frames it, with its compressed bytes written
+        # straight to the stream rather than copied through a RecordBuilder
+        compression = COMPRESSION.encode()
+        fields = struct.pack("<QQQII", start_time, end_time, len(data), zlib.crc32(data), len(compression))
+        fields += compression + struct.pack("<Q", len(compressed))
+        chunk_offset = self._stream.tell()
+        self._stream.write(struct.pack("<BQ", Opcode.CHUNK, len(fields) + len(compressed)) + fields)
+        self._stream.write(compressed)
         index_start = self._stream.tell()
-        channels = np.concatenate([np.full(len(n), c) for c, _, n, _ in self._pending])
+        if len(set(channel_ids)) == 1:
+            messages_of = {channel_ids[0]: slice(None)}
+        else:
+            channels = np.repeat(channel_ids, [len(n) for _, _, n, _ in self._pending])
+            messages_of = {c: channels == c for c in dict.fromkeys(channel_ids)}  # first-seen order
         index_offsets = {}
-        for channel_id in dict.fromkeys(c for c, _, _, _ in self._pending):  # first-seen order
-            chosen = channels == channel_id
-            entries = np.stack([times[chosen], offsets[chosen]], axis=1).astype("<u8").tobytes()
+        for channel_id, chosen in messages_of.items():
+            entries = np.column_stack((times[chosen], offsets[chosen])).astype("<u8").tobytes()
             index_offsets[channel_id] = self._stream.tell()
             self._stream.write(
                 struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(entries), channel_id, len(entries)) + entries
             )
         self._chunk_indexes.append(
             ChunkIndex(
-                message_start_time=chunk.message_start_time,
-                message_end_time=chunk.message_end_time,
+                message_start_time=start_time,
+                message_end_time=end_time,
                 chunk_start_offset=chunk_offset,
-                chunk_length=chunk_length,
+                chunk_length=index_start - chunk_offset,
                 message_index_offsets=index_offsets,
                 message_index_length=self._stream.tell() - index_start,
-                compression=chunk.compression,
+                compression=COMPRESSION,
                 compressed_size=len(compressed),
-                uncompressed_size=chunk.uncompressed_size,
+                uncompressed_size=len(data),
             )
         )
-        self._times.append((chunk.message_start_time, chunk.message_end_time))
+        self._times.append((start_time, end_time))
         self._pending, self._pending_size = [], 0
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
