@@ -20,6 +20,8 @@ mink's limit check. Only the self-collision limit, where on, adds general inequa
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import daqp
 import mink
 import mujoco
@@ -39,7 +41,8 @@ class StackedPointTask(mink.Task):
 
     Per iteration it costs one ``mj_jac`` per IK point (giving the rotation rows too where the
     pair also has an orientation task), one ``mj_jacBody`` per other orientation and one
-    ``mju_mulQuat`` + ``mju_quat2Vel`` per orientation, written into preallocated rows.
+    ``mju_mulQuat`` + ``mju_quat2Vel`` per orientation, written into preallocated rows through
+    views built once per output (:meth:`rows_writer`).
     """
 
     def __init__(self, robot: RobotModel) -> None:
@@ -61,16 +64,10 @@ class StackedPointTask(mink.Task):
         self.target_quat_inverse = np.tile([1.0, 0.0, 0.0, 0.0], (len(self.orientation_pairs), 1))
         """``(Ko, 4)`` inverses of the orientation targets (``w x y z``)."""
         self._relative_quat = np.empty(4)
-        position_rows = {int(pair): slice(3 * i, 3 * i + 3) for i, pair in enumerate(self.position_pairs)}
-        orientation_rows = {
-            int(pair): slice(self.first_orientation_row + 3 * i, self.first_orientation_row + 3 * i + 3)
-            for i, pair in enumerate(self.orientation_pairs)
-        }
-        self._jacobian_calls = [
-            (i, int(robot.ik_body_ids[pair]), position_rows[pair], orientation_rows.get(pair))
-            for i, pair in enumerate(self.position_pairs.tolist())
-        ] + [(None, int(robot.ik_body_ids[pair]), None, rows) for pair, rows in orientation_rows.items() if pair not in position_rows]
-        """``(point, body, position rows, orientation rows)``: one Jacobian call each."""
+        self._body_pos_w = np.empty((len(self.position_pairs), 3))
+        self._body_rot_w = np.empty((len(self.position_pairs), 9))
+        self._offsets_w = np.empty((len(self.position_pairs), 3))
+        self._points_buffer_w = np.empty((len(self.position_pairs), 3))
         self._jacobian_buffer = np.zeros((self.rows, nv))
         self._error_buffer = np.zeros(self.rows)
 
@@ -91,46 +88,61 @@ class StackedPointTask(mink.Task):
         self.cost = cost
 
     def _points_w(self, data) -> np.ndarray:
-        rot = data.xmat[self.position_bodies].reshape(-1, 3, 3)
-        return data.xpos[self.position_bodies] + np.einsum("kij,kj->ki", rot, self.offsets_m)
+        """The IK points ``(Kp, 3)`` [m, world], in a buffer overwritten by the next call."""
+        np.take(data.xpos, self.position_bodies, axis=0, out=self._body_pos_w)
+        np.take(data.xmat, self.position_bodies, axis=0, out=self._body_rot_w)
+        np.einsum("kij,kj->ki", self._body_rot_w.reshape(-1, 3, 3), self.offsets_m, out=self._offsets_w)
+        return np.add(self._body_pos_w, self._offsets_w, out=self._points_buffer_w)
 
-    def _error_into(self, data, points_w: np.ndarray, error: np.ndarray) -> None:
-        """Position errors, then world-frame rotation vectors of ``R R*^T`` (``q q*^-1`` by MuJoCo's
-        quaternion functions, principal angle), written into ``error`` ``(rows,)``."""
+    def rows_writer(self, model, data, jacobian: np.ndarray, error: np.ndarray) -> Callable[[], None]:
+        """A call that writes the error ``(rows,)`` into ``error`` and its world-frame Jacobian
+        ``(rows, nv)`` into ``jacobian`` at ``data``'s pose: rotation errors are those of ``R R*^T``
+        (``q q*^-1`` by MuJoCo's quaternion functions, principal angle). Every view it writes
+        through is built here, once."""
         first = self.first_orientation_row
-        np.subtract(points_w, self.pos_target_w, out=error[:first].reshape(-1, 3))
-        relative, xquat, inverse = self._relative_quat, data.xquat, self.target_quat_inverse
-        for k, body in enumerate(self.orientation_bodies.tolist()):
-            mujoco.mju_mulQuat(relative, xquat[body], inverse[k])
-            mujoco.mju_quat2Vel(error[first + 3 * k : first + 3 * k + 3], relative, 1.0)
+        position_rows = {int(pair): slice(3 * i, 3 * i + 3) for i, pair in enumerate(self.position_pairs)}
+        orientation_rows = {
+            int(pair): slice(first + 3 * i, first + 3 * i + 3) for i, pair in enumerate(self.orientation_pairs)
+        }
+        points_w = self._points_buffer_w
+        point_jacobians = [
+            (jacobian[position_rows[pair]], None if pair not in orientation_rows else jacobian[orientation_rows[pair]], points_w[i], body)
+            for i, (pair, body) in enumerate(zip(self.position_pairs.tolist(), self.position_bodies.tolist()))
+        ]
+        body_jacobians = [
+            (jacobian[rows], int(self.orientation_bodies[k]))
+            for k, (pair, rows) in enumerate(orientation_rows.items())
+            if pair not in position_rows
+        ]
+        relative = self._relative_quat
+        rotation_errors = [
+            (error[rows], data.xquat[body], self.target_quat_inverse[k])
+            for k, (rows, body) in enumerate(zip(orientation_rows.values(), self.orientation_bodies.tolist()))
+        ]
+        position_error = error[:first].reshape(-1, 3)
+        target_w = self.pos_target_w
+        mj_jac, mj_jac_body, mul_quat, quat_to_velocity = mujoco.mj_jac, mujoco.mj_jacBody, mujoco.mju_mulQuat, mujoco.mju_quat2Vel
 
-    def _jacobian_into(self, model, data, points_w: np.ndarray, jacobian: np.ndarray) -> None:
-        """World-frame Jacobian of the error written into ``jacobian`` ``(rows, nv)``."""
-        for point, body, position_rows, orientation_rows in self._jacobian_calls:
-            rotation = None if orientation_rows is None else jacobian[orientation_rows]
-            if point is None:
-                mujoco.mj_jacBody(model, data, None, rotation, body)
-            else:
-                mujoco.mj_jac(model, data, jacobian[position_rows], rotation, points_w[point], body)
+        def write() -> None:
+            self._points_w(data)
+            for position, rotation, point_w, body in point_jacobians:
+                mj_jac(model, data, position, rotation, point_w, body)
+            for rotation, body in body_jacobians:
+                mj_jac_body(model, data, None, rotation, body)
+            np.subtract(points_w, target_w, out=position_error)
+            for rotation_error, body_quat, target_inverse in rotation_errors:
+                mul_quat(relative, body_quat, target_inverse)
+                quat_to_velocity(rotation_error, relative, 1.0)
+
+        return write
 
     def compute_error(self, configuration: mink.Configuration) -> np.ndarray:
-        self._error_into(configuration.data, self._points_w(configuration.data), self._error_buffer)
+        self.rows_writer(configuration.model, configuration.data, self._jacobian_buffer, self._error_buffer)()
         return self._error_buffer.copy()
 
     def compute_jacobian(self, configuration: mink.Configuration) -> np.ndarray:
-        data = configuration.data
-        self._jacobian_into(configuration.model, data, self._points_w(data), self._jacobian_buffer)
+        self.rows_writer(configuration.model, configuration.data, self._jacobian_buffer, self._error_buffer)()
         return self._jacobian_buffer.copy()
-
-    def weighted_residual_into(self, model, data, weighted_jacobian: np.ndarray, weighted_error: np.ndarray) -> None:
-        """mink's weighted residual (``cost J`` and ``-cost e``, see ``Task.compute_qp_residual``)
-        written into the given rows, the IK points computed once for the error and the Jacobian."""
-        points_w = self._points_w(data)
-        self._jacobian_into(model, data, points_w, weighted_jacobian)
-        weighted_jacobian *= self.cost[:, None]
-        self._error_into(data, points_w, weighted_error)
-        weighted_error *= self.cost
-        np.negative(weighted_error, out=weighted_error)
 
 
 class MinkBackend:
@@ -173,11 +185,22 @@ class MinkBackend:
         # the QP's weighted residual rows, stacked as mink.solve_ik stacks them: the IK points', then
         # the posture task's (its weighted Jacobian, cost x identity without the free joint, is constant)
         rows = self.points.rows
+        data = self.configuration.data
         self.weighted_jacobian = np.zeros((rows + model.nv, model.nv))
         self.weighted_jacobian[rows:] = self.posture.cost[:, None] * self.posture.compute_jacobian(self.configuration)
         self.weighted_error = np.zeros(rows + model.nv)
+        self._write_point_rows = self.points.rows_writer(model, data, self.weighted_jacobian[:rows], self.weighted_error[:rows])
         self._posture_error = np.zeros(model.nv)
         self._free_dofs = np.flatnonzero(model.jnt_type[model.dof_jntid] == mujoco.mjtJoint.mjJNT_FREE)
+        self._hessian = np.empty((model.nv, model.nv))
+        self._hessian_diagonal = self._hessian.reshape(-1)[:: model.nv + 1]
+        self._linear = np.empty(model.nv)
+        self._limited_q = np.empty(len(self.limited_dofs))
+        self._limit_step = np.empty(len(self.limited_dofs))
+        self._upper = np.empty(model.nv)
+        self._lower = np.empty(model.nv)
+        self._no_rows = np.zeros((0, model.nv))
+        self._sense = np.zeros(model.nv, dtype=np.intc)
         self.first = True
 
     def reset(self, qpos: np.ndarray) -> None:
@@ -186,45 +209,56 @@ class MinkBackend:
 
     def _velocity(self, dt_s: float, speed_limited: bool) -> np.ndarray:
         """The QP's solution: tangent velocity ``(nv,)`` for one step of ``dt_s``."""
-        configuration = self.configuration
-        model, data = configuration.model, configuration.data
-        nv, point_rows = model.nv, self.points.rows
+        model, data = self.configuration.model, self.configuration.data
+        point_rows = self.points.rows
         weighted, error = self.weighted_jacobian, self.weighted_error
-        self.points.weighted_residual_into(model, data, weighted[:point_rows], error[:point_rows])
+        self._write_point_rows()
+        point_cost = self.points.cost
+        np.multiply(weighted[:point_rows], point_cost[:, None], out=weighted[:point_rows])
+        np.multiply(error[:point_rows], point_cost, out=error[:point_rows])
+        np.negative(error[:point_rows], out=error[:point_rows])
         # the posture task's residual as mink computes it: q - q* on the manifold, none on the free joint
         posture_error = self._posture_error
         mujoco.mj_differentiatePos(model, posture_error, 1.0, self.posture.target_q, data.qpos)
         posture_error[self._free_dofs] = 0.0
-        np.multiply(self.posture.cost, -posture_error, out=error[point_rows:])
-        hessian = weighted.T @ weighted
-        hessian.flat[:: nv + 1] += self.settings.damping  # both tasks' Levenberg-Marquardt damping is 0
-        linear = -(error @ weighted)
-        q = data.qpos[self.limited_qpos]
-        upper = np.full(nv, _UNBOUNDED)
-        lower = np.full(nv, -_UNBOUNDED)
-        upper[self.limited_dofs] = self.position_gain * (self.upper_qpos - q)
-        lower[self.limited_dofs] = -self.position_gain * (q - self.lower_qpos)
+        np.negative(posture_error, out=posture_error)
+        np.multiply(self.posture.cost, posture_error, out=error[point_rows:])
+        hessian, linear = self._hessian, self._linear
+        np.matmul(weighted.T, weighted, out=hessian)
+        np.add(self._hessian_diagonal, self.settings.damping, out=self._hessian_diagonal)  # both tasks' Levenberg-Marquardt damping is 0
+        np.matmul(error, weighted, out=linear)
+        np.negative(linear, out=linear)
+        upper, lower, q, limit_step = self._upper, self._lower, self._limited_q, self._limit_step
+        upper.fill(_UNBOUNDED)
+        lower.fill(-_UNBOUNDED)
+        np.take(data.qpos, self.limited_qpos, out=q)
+        np.subtract(self.upper_qpos, q, out=limit_step)
+        upper[self.limited_dofs] = np.multiply(self.position_gain, limit_step, out=limit_step)
+        np.subtract(q, self.lower_qpos, out=limit_step)
+        lower[self.limited_dofs] = np.multiply(-self.position_gain, limit_step, out=limit_step)
         if speed_limited:
             step = self.max_speed * dt_s
             upper[self.speed_dofs] = np.minimum(upper[self.speed_dofs], step)
             lower[self.speed_dofs] = np.maximum(lower[self.speed_dofs], -step)
-        rows = np.zeros((0, nv))
+        rows, sense = self._no_rows, self._sense
         if self.collision is not None:
-            inequality = self.collision.compute_qp_inequalities(configuration, dt_s)
+            inequality = self.collision.compute_qp_inequalities(self.configuration, dt_s)
             if not inequality.inactive:
                 rows = inequality.G
                 upper = np.concatenate([upper, inequality.h])
                 lower = np.concatenate([lower, np.full(len(inequality.h), -_UNBOUNDED)])
-        step, _, exitflag, _ = daqp.solve(hessian, linear, rows, upper, lower, np.zeros(len(upper), dtype=np.intc))
+                sense = np.zeros(len(upper), dtype=np.intc)
+        step, _, exitflag, _ = daqp.solve(hessian, linear, rows, upper, lower, sense)
         if exitflag <= 0:
             raise CrossBFMError(f"IK QP has no solution (daqp exit flag {exitflag})")
         return step / dt_s
 
     def _iterate(self, iterations: int, dt_s: float, speed_limited: bool) -> int:
+        tolerance = self.settings.tolerance_rad
         for it in range(1, iterations + 1):
             velocity = self._velocity(dt_s, speed_limited)
             self.configuration.integrate_inplace(velocity, dt_s)
-            if np.abs(velocity).max() * dt_s < self.settings.tolerance_rad:
+            if np.abs(velocity).max() * dt_s < tolerance:
                 return it
         return iterations
 
