@@ -58,6 +58,7 @@ class StackedPointTask(mink.Task):
             np.repeat([pairs[k].orientation_weight for k in self.orientation_pairs], 3),
         ])
         super().__init__(cost=self.full_cost.copy(), gain=1.0, lm_damping=0.0)
+        self.set_cost_mask(None)
         self.rows = self.full_cost.size
         self.first_orientation_row = 3 * len(self.position_pairs)
         self.pos_target_w = np.zeros((len(self.position_pairs), 3))
@@ -86,6 +87,9 @@ class StackedPointTask(mink.Task):
             keep = np.repeat(position_mask[self.position_pairs], 3)
             cost[: keep.size] *= keep
         self.cost = cost
+        self.cost_column = cost[:, None]
+        self.negative_cost = -cost
+        """``-cost``: the weighted error is ``error x -cost`` (the same bits as ``-(cost x error)``)."""
 
     def _points_w(self, data) -> np.ndarray:
         """The IK points ``(Kp, 3)`` [m, world], in a buffer overwritten by the next call."""
@@ -191,7 +195,11 @@ class MinkBackend:
         self.weighted_error = np.zeros(rows + model.nv)
         self._write_point_rows = self.points.rows_writer(model, data, self.weighted_jacobian[:rows], self.weighted_error[:rows])
         self._posture_error = np.zeros(model.nv)
-        self._free_dofs = np.flatnonzero(model.jnt_type[model.dof_jntid] == mujoco.mjtJoint.mjJNT_FREE)
+        self._negative_posture_cost = -self.posture.cost
+        self._free_dof_rows = rows + np.flatnonzero(model.jnt_type[model.dof_jntid] == mujoco.mjtJoint.mjJNT_FREE)
+        self._speed_bounds: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        """Per step duration [s]: the bounds on the step of dofs without a joint limit, and of the
+        limited dofs (``+-inf`` where no speed limit applies), for :meth:`_bounds`."""
         self._hessian = np.empty((model.nv, model.nv))
         self._hessian_diagonal = self._hessian.reshape(-1)[:: model.nv + 1]
         self._linear = np.empty(model.nv)
@@ -199,6 +207,7 @@ class MinkBackend:
         self._limit_step = np.empty(len(self.limited_dofs))
         self._upper = np.empty(model.nv)
         self._lower = np.empty(model.nv)
+        self._unbounded = (np.full(model.nv, _UNBOUNDED), np.full(model.nv, -_UNBOUNDED))
         self._no_rows = np.zeros((0, model.nv))
         self._sense = np.zeros(model.nv, dtype=np.intc)
         self.first = True
@@ -213,33 +222,21 @@ class MinkBackend:
         point_rows = self.points.rows
         weighted, error = self.weighted_jacobian, self.weighted_error
         self._write_point_rows()
-        point_cost = self.points.cost
-        np.multiply(weighted[:point_rows], point_cost[:, None], out=weighted[:point_rows])
-        np.multiply(error[:point_rows], point_cost, out=error[:point_rows])
-        np.negative(error[:point_rows], out=error[:point_rows])
-        # the posture task's residual as mink computes it: q - q* on the manifold, none on the free joint
+        points = self.points
+        np.multiply(weighted[:point_rows], points.cost_column, out=weighted[:point_rows])
+        np.multiply(error[:point_rows], points.negative_cost, out=error[:point_rows])
+        # the posture task's weighted residual as mink computes it: q - q* on the manifold, none on
+        # the free joint (-0: the bits of -(cost x 0))
         posture_error = self._posture_error
         mujoco.mj_differentiatePos(model, posture_error, 1.0, self.posture.target_q, data.qpos)
-        posture_error[self._free_dofs] = 0.0
-        np.negative(posture_error, out=posture_error)
-        np.multiply(self.posture.cost, posture_error, out=error[point_rows:])
+        np.multiply(posture_error, self._negative_posture_cost, out=error[point_rows:])
+        error[self._free_dof_rows] = -0.0
         hessian, linear = self._hessian, self._linear
         np.matmul(weighted.T, weighted, out=hessian)
         np.add(self._hessian_diagonal, self.settings.damping, out=self._hessian_diagonal)  # both tasks' Levenberg-Marquardt damping is 0
         np.matmul(error, weighted, out=linear)
         np.negative(linear, out=linear)
-        upper, lower, q, limit_step = self._upper, self._lower, self._limited_q, self._limit_step
-        upper.fill(_UNBOUNDED)
-        lower.fill(-_UNBOUNDED)
-        np.take(data.qpos, self.limited_qpos, out=q)
-        np.subtract(self.upper_qpos, q, out=limit_step)
-        upper[self.limited_dofs] = np.multiply(self.position_gain, limit_step, out=limit_step)
-        np.subtract(q, self.lower_qpos, out=limit_step)
-        lower[self.limited_dofs] = np.multiply(-self.position_gain, limit_step, out=limit_step)
-        if speed_limited:
-            step = self.max_speed * dt_s
-            upper[self.speed_dofs] = np.minimum(upper[self.speed_dofs], step)
-            lower[self.speed_dofs] = np.maximum(lower[self.speed_dofs], -step)
+        upper, lower = self._bounds(data.qpos, dt_s if speed_limited else None)
         rows, sense = self._no_rows, self._sense
         if self.collision is not None:
             inequality = self.collision.compute_qp_inequalities(self.configuration, dt_s)
@@ -252,6 +249,33 @@ class MinkBackend:
         if exitflag <= 0:
             raise CrossBFMError(f"IK QP has no solution (daqp exit flag {exitflag})")
         return step / dt_s
+
+    def _bounds(self, qpos: np.ndarray, dt_s: float | None) -> tuple[np.ndarray, np.ndarray]:
+        """Upper and lower bounds ``(nv,)`` on the step [rad or m]: mink's ``ConfigurationLimit``
+        (gain x distance to the limit) and, for a step of ``dt_s`` (``None``: off),
+        ``VelocityLimit`` (max speed x ``dt_s``); the tighter one of the two per dof."""
+        if dt_s is None:
+            upper_template, lower_template = self._unbounded
+        else:
+            if dt_s not in self._speed_bounds:
+                upper_template, lower_template = (bound.copy() for bound in self._unbounded)
+                step = self.max_speed * dt_s
+                upper_template[self.speed_dofs] = step
+                lower_template[self.speed_dofs] = -step
+                self._speed_bounds[dt_s] = upper_template, lower_template
+            upper_template, lower_template = self._speed_bounds[dt_s]
+        upper, lower, q, limit_step = self._upper, self._lower, self._limited_q, self._limit_step
+        limited = self.limited_dofs
+        np.copyto(upper, upper_template)
+        np.copyto(lower, lower_template)
+        np.take(qpos, self.limited_qpos, out=q)
+        np.subtract(self.upper_qpos, q, out=limit_step)
+        np.multiply(self.position_gain, limit_step, out=limit_step)
+        upper[limited] = np.minimum(limit_step, upper_template[limited], out=limit_step)
+        np.subtract(q, self.lower_qpos, out=limit_step)
+        np.multiply(-self.position_gain, limit_step, out=limit_step)
+        lower[limited] = np.maximum(limit_step, lower_template[limited], out=limit_step)
+        return upper, lower
 
     def _iterate(self, iterations: int, dt_s: float, speed_limited: bool) -> int:
         tolerance = self.settings.tolerance_rad
