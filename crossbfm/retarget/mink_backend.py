@@ -92,9 +92,11 @@ class StackedPointTask(mink.Task):
         """``-cost``: the weighted error is ``error x -cost`` (the same bits as ``-(cost x error)``)."""
 
     def _points_w(self, data) -> np.ndarray:
-        """The IK points ``(Kp, 3)`` [m, world], in a buffer overwritten by the next call."""
-        np.take(data.xpos, self.position_bodies, axis=0, out=self._body_pos_w)
-        np.take(data.xmat, self.position_bodies, axis=0, out=self._body_rot_w)
+        """The IK points ``(Kp, 3)`` [m, world], in a buffer overwritten by the next call (the
+        gathers take ``mode="clip"``: numpy buffers ``out`` under the default ``"raise"``; the
+        indices are valid body ids)."""
+        np.take(data.xpos, self.position_bodies, axis=0, out=self._body_pos_w, mode="clip")
+        np.take(data.xmat, self.position_bodies, axis=0, out=self._body_rot_w, mode="clip")
         np.einsum("kij,kj->ki", self._body_rot_w.reshape(-1, 3, 3), self.offsets_m, out=self._offsets_w)
         return np.add(self._body_pos_w, self._offsets_w, out=self._points_buffer_w)
 
@@ -268,7 +270,7 @@ class MinkBackend:
         limited = self.limited_dofs
         np.copyto(upper, upper_template)
         np.copyto(lower, lower_template)
-        np.take(qpos, self.limited_qpos, out=q)
+        np.take(qpos, self.limited_qpos, out=q, mode="clip")
         np.subtract(self.upper_qpos, q, out=limit_step)
         np.multiply(self.position_gain, limit_step, out=limit_step)
         upper[limited] = np.minimum(limit_step, upper_template[limited], out=limit_step)
