@@ -64,6 +64,9 @@ class StackedPointTask(mink.Task):
         self.pos_target_w = np.zeros((len(self.position_pairs), 3))
         self.target_quat_inverse = np.tile([1.0, 0.0, 0.0, 0.0], (len(self.orientation_pairs), 1))
         """``(Ko, 4)`` inverses of the orientation targets (``w x y z``)."""
+        self._target_quats = list(self.target_quat_inverse)
+        self._target_quat_vectors = self.target_quat_inverse[:, 1:]
+        self._orientation_pair_list = self.orientation_pairs.tolist()
         self._relative_quat = np.empty(4)
         self._body_pos_w = np.empty((len(self.position_pairs), 3))
         self._body_rot_w = np.empty((len(self.position_pairs), 9))
@@ -74,11 +77,12 @@ class StackedPointTask(mink.Task):
 
     def set_targets(self, pos_w: np.ndarray, rot_w: np.ndarray) -> None:
         """Targets of all K pairs ``(K, 3)`` / ``(K, 3, 3)`` (unused rows are ignored)."""
-        self.pos_target_w[:] = pos_w[self.position_pairs]
-        inverse = self.target_quat_inverse
-        for k, pair in enumerate(self.orientation_pairs.tolist()):
-            mujoco.mju_mat2Quat(inverse[k], rot_w[pair].reshape(-1))
-        np.negative(inverse[:, 1:], out=inverse[:, 1:])
+        np.take(pos_w, self.position_pairs, axis=0, out=self.pos_target_w, mode="clip")
+        rot_w = rot_w.reshape(-1, 9)
+        mat_to_quat = mujoco.mju_mat2Quat
+        for quat, pair in zip(self._target_quats, self._orientation_pair_list):
+            mat_to_quat(quat, rot_w[pair])
+        np.negative(self._target_quat_vectors, out=self._target_quat_vectors)
 
     def set_cost_mask(self, position_mask: np.ndarray | None) -> None:
         """Keep the position cost only of pairs where ``position_mask`` (K,) is true (``None``: all)."""
