@@ -16,6 +16,13 @@ bit-identical to stacking mink's per-task residuals); the joint limits are simpl
 (both mink limits bound one coordinate each, so they are daqp's box constraints, their
 intersection computed in numpy); and daqp is called without ``qpsolvers``' problem building and
 mink's limit check. Only the self-collision limit, where on, adds general inequality rows.
+
+Nothing is allocated per iteration but daqp's solution: the views the point rows are written
+through are built once (:meth:`StackedPointTask.rows_writer`), the Hessian, gradient and step
+bounds are preallocated and written with numpy's ``out=``, and the speed limit's share of the
+bounds is kept per step duration. Every change keeps numpy's and BLAS's order of operations, so
+the solution's bits are those of the per-task stacking (a constant posture block added to the
+point rows' ``W^T W`` would change them).
 """
 
 from __future__ import annotations
@@ -80,7 +87,7 @@ class StackedPointTask(mink.Task):
         np.take(pos_w, self.position_pairs, axis=0, out=self.pos_target_w, mode="clip")
         rot_w = rot_w.reshape(-1, 9)
         mat_to_quat = mujoco.mju_mat2Quat
-        for quat, pair in zip(self._target_quats, self._orientation_pair_list):
+        for quat, pair in zip(self._target_quats, self._orientation_pair_list, strict=True):
             mat_to_quat(quat, rot_w[pair])
         np.negative(self._target_quat_vectors, out=self._target_quat_vectors)
 
@@ -115,23 +122,25 @@ class StackedPointTask(mink.Task):
             int(pair): slice(first + 3 * i, first + 3 * i + 3) for i, pair in enumerate(self.orientation_pairs)
         }
         points_w = self._points_buffer_w
+        position_bodies, orientation_bodies = self.position_bodies.tolist(), self.orientation_bodies.tolist()
         point_jacobians = [
-            (jacobian[position_rows[pair]], None if pair not in orientation_rows else jacobian[orientation_rows[pair]], points_w[i], body)
-            for i, (pair, body) in enumerate(zip(self.position_pairs.tolist(), self.position_bodies.tolist()))
+            (jacobian[rows], jacobian[orientation_rows[pair]] if pair in orientation_rows else None, points_w[i], body)
+            for i, ((pair, rows), body) in enumerate(zip(position_rows.items(), position_bodies, strict=True))
         ]
         body_jacobians = [
-            (jacobian[rows], int(self.orientation_bodies[k]))
+            (jacobian[rows], orientation_bodies[k])
             for k, (pair, rows) in enumerate(orientation_rows.items())
             if pair not in position_rows
         ]
         relative = self._relative_quat
         rotation_errors = [
             (error[rows], data.xquat[body], self.target_quat_inverse[k])
-            for k, (rows, body) in enumerate(zip(orientation_rows.values(), self.orientation_bodies.tolist()))
+            for k, (rows, body) in enumerate(zip(orientation_rows.values(), orientation_bodies, strict=True))
         ]
         position_error = error[:first].reshape(-1, 3)
         target_w = self.pos_target_w
-        mj_jac, mj_jac_body, mul_quat, quat_to_velocity = mujoco.mj_jac, mujoco.mj_jacBody, mujoco.mju_mulQuat, mujoco.mju_quat2Vel
+        mj_jac, mj_jac_body = mujoco.mj_jac, mujoco.mj_jacBody
+        mul_quat, quat_to_velocity = mujoco.mju_mulQuat, mujoco.mju_quat2Vel
 
         def write() -> None:
             self._points_w(data)
@@ -199,7 +208,9 @@ class MinkBackend:
         self.weighted_jacobian = np.zeros((rows + model.nv, model.nv))
         self.weighted_jacobian[rows:] = self.posture.cost[:, None] * self.posture.compute_jacobian(self.configuration)
         self.weighted_error = np.zeros(rows + model.nv)
-        self._write_point_rows = self.points.rows_writer(model, data, self.weighted_jacobian[:rows], self.weighted_error[:rows])
+        self._write_point_rows = self.points.rows_writer(
+            model, data, self.weighted_jacobian[:rows], self.weighted_error[:rows]
+        )
         self._posture_error = np.zeros(model.nv)
         self._negative_posture_cost = -self.posture.cost
         self._free_dof_rows = rows + np.flatnonzero(model.jnt_type[model.dof_jntid] == mujoco.mjtJoint.mjJNT_FREE)
@@ -239,7 +250,8 @@ class MinkBackend:
         error[self._free_dof_rows] = -0.0
         hessian, linear = self._hessian, self._linear
         np.matmul(weighted.T, weighted, out=hessian)
-        np.add(self._hessian_diagonal, self.settings.damping, out=self._hessian_diagonal)  # both tasks' Levenberg-Marquardt damping is 0
+        # both tasks' Levenberg-Marquardt damping is 0
+        np.add(self._hessian_diagonal, self.settings.damping, out=self._hessian_diagonal)
         np.matmul(error, weighted, out=linear)
         np.negative(linear, out=linear)
         upper, lower = self._bounds(data.qpos, dt_s if speed_limited else None)
