@@ -77,39 +77,35 @@ def message_records(
     rectangle of the buffer, filled block by block with the columns its messages keep.
     """
     count = len(log_time_ns)
-    header = np.empty(count, MESSAGE_HEADER)
-    parts = [(header.view(np.uint8).reshape(count, -1), np.ones((1, 1), bool)), *blocks]
-    varying = [keep for _, keep in parts if len(keep) == count and count > 1]  # kept bytes per message
+    varying = [keep for _, keep in blocks if len(keep) == count and count > 1]  # kept bytes per message
     layout = np.concatenate([*varying, np.zeros((count, 0), bool)], axis=1)
     edges = np.flatnonzero((layout[1:] != layout[:-1]).any(axis=1)) + 1  # where the kept bytes change
     bounds = [0, *edges.tolist(), count] if count else [0]
-    runs = []  # (first, stop, [(cells, kept columns: (w,) bool row, or None for all, kept width)])
+    runs = []  # (first, stop, [(cells, kept columns: a slice, or a (w,) bool row, kept width)])
     for first, stop in itertools.pairwise(bounds):
         kept = []
-        for cells, keep in parts:
+        for cells, keep in blocks:
             row = keep[first if len(keep) == count else 0]
-            if len(row) == 1:  # the whole block or none of it
-                if row[0]:
-                    kept.append((cells, None, cells.shape[1]))
-            else:
-                width = int(np.count_nonzero(row))
-                kept.append((cells, None if width == len(row) else row, width))
+            width = int(np.count_nonzero(row)) if len(row) > 1 else cells.shape[1] * bool(row[0])
+            if width:  # a varint keeps a prefix of its cells: a slice, no copy
+                kept.append((cells, slice(0, width) if row[:width].all() else row, width))
         runs.append((first, stop, kept))
-    run_lengths = [sum(width for _, _, width in kept) for _, _, kept in runs]
+    run_lengths = [MESSAGE_HEADER.itemsize + sum(width for _, _, width in kept) for _, _, kept in runs]
     lengths = np.repeat(np.array(run_lengths, np.int64), [stop - first for first, stop, _ in runs])
-    header["opcode"] = Opcode.MESSAGE
-    header["length"] = lengths - 9  # the record's body: after opcode and length
-    header["channel"] = channel_id
-    header["sequence"] = sequence
-    header["log"] = log_time_ns
-    header["publish"] = log_time_ns
     records = np.empty(int(lengths.sum()), np.uint8)
     begin = 0
     for (first, stop, kept), length in zip(runs, run_lengths, strict=True):
         rows = records[begin : begin + (stop - first) * length].reshape(stop - first, length)
-        column = 0
+        header = rows[:, : MESSAGE_HEADER.itemsize].view(MESSAGE_HEADER)[:, 0]  # the framing, in place
+        header["opcode"] = Opcode.MESSAGE
+        header["length"] = length - 9  # the record's body: after opcode and length
+        header["channel"] = channel_id
+        header["sequence"] = sequence[first:stop]
+        header["log"] = log_time_ns[first:stop]
+        header["publish"] = log_time_ns[first:stop]
+        column = MESSAGE_HEADER.itemsize
         for cells, columns, width in kept:
-            rows[:, column : column + width] = cells[first:stop] if columns is None else cells[first:stop, columns]
+            rows[:, column : column + width] = cells[first:stop, columns]
             column += width
         begin += (stop - first) * length
     return records, lengths
