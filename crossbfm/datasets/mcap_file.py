@@ -77,9 +77,12 @@ def message_records(
     rectangle of the buffer, filled block by block with the columns its messages keep.
     """
     count = len(log_time_ns)
-    varying = [keep for _, keep in blocks if len(keep) == count and count > 1]  # kept bytes per message
-    layout = np.concatenate([*varying, np.zeros((count, 0), bool)], axis=1)
-    edges = np.flatnonzero((layout[1:] != layout[:-1]).any(axis=1)) + 1  # where the kept bytes change
+    changed = np.zeros(max(count - 1, 0), bool)  # message i + 1 keeps other bytes than message i
+    for _, keep in blocks:
+        if len(keep) == count and count > 1:  # kept bytes per message: a 1-D pass per byte column
+            for column in keep.T:
+                changed |= column[1:] != column[:-1]
+    edges = np.flatnonzero(changed) + 1
     bounds = [0, *edges.tolist(), count] if count else [0]
     runs = []  # (first, stop, [(cells, kept columns: a slice, or a (w,) bool row, kept width)])
     for first, stop in itertools.pairwise(bounds):

@@ -128,16 +128,19 @@ def _varint(value: int) -> bytes:
 
 
 def _varint_columns(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Varint bytes of ``(T,)`` integers as ``(T, w)`` uint8 cells and the ``(T, w)`` bytes in use;
-    ``w`` is the length of the longest (at most 10: a 64-bit value in 7-bit groups)."""
-    raw = values.astype(np.int64).view(np.uint64)[:, None]  # negative: 64-bit two's complement
+    """Varint bytes of ``(T,)`` integers as ``(T, w)`` uint8 cells and the ``(T, w)`` bytes a
+    proto3 field holds (none for a zero: proto3 leaves it out); ``w`` is the length of the longest
+    (at most 10: a 64-bit value in 7-bit groups). Built a byte column at a time: numpy's
+    ``(T, 1)``-by-``(w,)`` broadcasts take a slow path, ~20x these 1-D passes."""
+    raw = values.astype(np.int64).view(np.uint64)  # negative: 64-bit two's complement
     width = max(1, -(-int(raw.max(initial=0)).bit_length() // 7))
-    shifts = np.arange(width, dtype=np.uint64) * np.uint64(7)
-    groups = raw >> shifts
-    used = np.maximum(1, (groups != 0).sum(axis=1, keepdims=True))  # bytes per value
-    index = np.arange(width)[None, :]
-    cells = ((groups & np.uint64(0x7F)) | np.where(index < used - 1, np.uint64(0x80), np.uint64(0))).astype(np.uint8)
-    return cells, index < used
+    cells = np.empty((len(raw), width), np.uint8)
+    kept = np.empty((len(raw), width), bool)
+    for k in range(width):
+        group = raw >> np.uint64(7 * k)  # this byte's 7 bits and every higher one
+        cells[:, k] = (group & np.uint64(0x7F)) | (group > np.uint64(0x7F)) * np.uint64(0x80)  # 0x80: more follow
+        kept[:, k] = group != 0
+    return cells, kept
 
 
 Block = tuple[np.ndarray, np.ndarray]
@@ -173,15 +176,14 @@ def encode_table(message_type: MessageType, count: int, arrays: Mapping[str, np.
             elif values.shape[1] != 1:
                 raise ValueError(f"{message_type.full_name}.{name} is scalar but got {values.shape[1]} values per row")
             else:
-                present = row_bytes.any(axis=1, keepdims=True)  # -0.0 is written, as protobuf does
+                present = values.view(f"<u{values.itemsize}") != 0  # any bit set: -0.0 is written, as protobuf does
                 tag = np.frombuffer(_varint(number << 3 | wire), np.uint8)
                 blocks += [(np.broadcast_to(tag, (count, len(tag))), present), (row_bytes, present)]
         elif f.kind in _VARINT_KINDS and not f.repeated:
             values = np.asarray(arrays[name]).reshape(count)
-            present = (values != 0)[:, None]
             tag = np.frombuffer(_varint(number << 3), np.uint8)
-            varint, used = _varint_columns(values)
-            blocks += [(np.broadcast_to(tag, (count, len(tag))), present), (varint, used & present)]
+            varint, kept = _varint_columns(values)
+            blocks += [(np.broadcast_to(tag, (count, len(tag))), kept[:, :1]), (varint, kept)]
         else:
             return None
     return blocks
