@@ -208,11 +208,13 @@ class ChunkedMcapFile:
             messages_of = {c: channels == c for c in dict.fromkeys(channel_ids)}  # first-seen order
         index_offsets = {}
         for channel_id, chosen in messages_of.items():
-            entries = np.column_stack((times[chosen], offsets[chosen])).astype("<u8").tobytes()
+            entries = np.empty((len(offsets[chosen]), 2), "<u8")  # (log time, offset in the chunk) per message
+            entries[:, 0], entries[:, 1] = times[chosen], offsets[chosen]
             index_offsets[channel_id] = self._stream.tell()
             self._stream.write(
-                struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + len(entries), channel_id, len(entries)) + entries
+                struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + entries.nbytes, channel_id, entries.nbytes)
             )
+            self._stream.write(entries)
         self._chunk_indexes.append(
             ChunkIndex(
                 message_start_time=start_time,
