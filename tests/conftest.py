@@ -29,6 +29,21 @@ def lafan_dir(shared: Path) -> Path:
     return path
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """The test process handles Ctrl-C as Python does by default, even where it was started with
+    SIGINT ignored, so the processes the tests start inherit the default disposition.
+
+    A shell without job control starts a background command (``.ci/run > log 2>&1 &`` in a script)
+    with SIGINT and SIGQUIT ignored (POSIX), pytest-xdist's workers inherit that from the controller,
+    and so do the ``pipeline`` runs the tests start: Python then installs no KeyboardInterrupt
+    handler, and the Ctrl-C tests' runs ignored their SIGINT and finished with exit 0. A user's
+    terminal starts the command with the default, which is what those tests check. Runs in the
+    controller before it starts the workers, and in each worker.
+    """
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def _restore_default_sigint(when: str) -> None:
     if threading.current_thread() is not threading.main_thread():  # only the main thread may set handlers
         return
@@ -40,12 +55,11 @@ def _restore_default_sigint(when: str) -> None:
 
 @pytest.fixture(autouse=True)
 def _default_sigint(request):
-    """Every test runs with Python's own Ctrl-C handler, and whatever left another is named.
-
-    Child processes inherit an ignored SIGINT, and Python then installs no KeyboardInterrupt
-    handler: a test process left with ``SIG_IGN`` by something that ran in it before made the
-    Ctrl-C tests' ``pipeline`` runs ignore Ctrl-C and finish with exit 0 in one CI run. A user's
-    terminal starts the command with the default handler, which is what those tests check.
+    """Guard: a test, fixture or library that leaves another SIGINT handler in the test process is
+    named in a warning, and the next test gets Python's own again (the start-up case, an ignored
+    SIGINT inherited from the shell, is :func:`pytest_configure`'s). Nothing in the suite sets one
+    today; an in-process run (the inline executor, a Ray driver, a viewer) that did would make the
+    Ctrl-C tests' ``pipeline`` runs inherit it.
     """
     _restore_default_sigint(f"before {request.node.nodeid} (left by its fixtures or an earlier test)")
     yield
