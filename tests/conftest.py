@@ -29,7 +29,7 @@ def lafan_dir(shared: Path) -> Path:
     return path
 
 
-def pytest_configure(config: pytest.Config) -> None:
+def pytest_configure() -> None:
     """The test process handles Ctrl-C as Python does by default, even where it was started with
     SIGINT ignored, so the processes the tests start inherit the default disposition.
 
