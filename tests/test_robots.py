@@ -143,6 +143,30 @@ def test_mesh_lowest_point_matches_all_vertices():
         assert approx <= exact + 1e-3  # primitives may be lower still; meshes within 1 mm
 
 
+@pytest.mark.parametrize("name", ["g1", "h1", "t1"])
+def test_mesh_lowest_point_search_skips_only_meshes_that_cannot_be_lowest(name):
+    """The frames a mesh is not searched on change no lowest point: the same numbers as searching every frame."""
+    robot = compile_robot(name)
+    from crossbfm.robots.geometry import CollisionGeometry
+
+    model, geometry = robot.model, robot.collision
+    exhaustive = CollisionGeometry(model)
+    exhaustive._reach_m = dict.fromkeys(exhaustive._reach_m, np.inf)  # every mesh searched on every frame
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(1)
+    low, high = robot.joint_range_rad.T
+    frames = 600
+    geom_xpos, geom_xmat = np.empty((frames, model.ngeom, 3)), np.empty((frames, model.ngeom, 9))
+    for t in range(frames):  # tumbling, any joint angles in range: every mesh is lowest on some frame
+        data.qpos[:] = robot.standing_qpos
+        data.qpos[3:7] = rng.normal(size=4)
+        data.qpos[3:7] /= np.linalg.norm(data.qpos[3:7])
+        data.qpos[robot.joint_qpos_adr] = np.where(robot.joint_limited, rng.uniform(low, high), rng.uniform(-np.pi, np.pi, len(low)))
+        mujoco.mj_kinematics(model, data)
+        geom_xpos[t], geom_xmat[t] = data.geom_xpos, data.geom_xmat
+    assert geometry.lowest_point_z(geom_xpos, geom_xmat).tobytes() == exhaustive.lowest_point_z(geom_xpos, geom_xmat).tobytes()
+
+
 def _write_variant(tmp_path: Path, name: str, edit) -> Path:
     text = (CONFIG_DIR / "g1.toml").read_text().replace('name = "g1"', f'name = "{name}"')
     path = tmp_path / f"{name}.toml"
