@@ -8,7 +8,8 @@
 "ik_settings": {field: value}}}}`` (the IK settings that differ from the defaults of the checkout
 that wrote it). ``OUT.json``: ``{"summary": {robot: {method: {...}}}, "not_run": {method: reason}}``
 with frames/s measured as in ``retarget.py`` (after the same untimed warm-up): IK frames per CPU-second (``timings_s["ik_cpu_s"]``),
-end to end per CPU-second of the ``retarget_clip`` call, and the non-IK share of the IK's time.
+end to end per CPU-second of the ``retarget_clip`` call, the non-IK share of the IK's time, and the
+post-IK pass's share (NaN where the checkout does not time that pass).
 A method whose settings this checkout lacks is left out, with the reason.
 
 Not a benchmark itself: ``retarget.py`` runs it, with the baseline's package first on the path.
@@ -52,17 +53,19 @@ def main(spec_path: str, out_path: str) -> int:
         for method, ik_settings in settings.items():
             # untimed, as in retarget.py: the process's one-time imports and caches
             retarget_clip(humans[0].slice_frames(0, WARM_UP_FRAMES), robot, backend=spec["methods"][method]["backend"], settings=ik_settings)
-            frames = ik_cpu_s = total_cpu_s = 0.0
+            frames = ik_cpu_s = total_cpu_s = post_ik_cpu_s = 0.0
             for human in humans:
                 started_cpu = time.process_time()
                 result = retarget_clip(human, robot, backend=spec["methods"][method]["backend"], settings=ik_settings)
                 total_cpu_s += time.process_time() - started_cpu
                 ik_cpu_s += result.timings_s["ik_cpu_s"]
+                post_ik_cpu_s += result.timings_s.get("post_ik_cpu_s", float("nan"))  # timed since stop 24
                 frames += human.num_frames
             summary.setdefault(robot_name, {})[method] = {
                 "fps": frames / ik_cpu_s,
                 "fps_end_to_end": frames / total_cpu_s,
                 "non_ik_share": (total_cpu_s - ik_cpu_s) / ik_cpu_s,
+                "post_ik_share": post_ik_cpu_s / ik_cpu_s,
             }
             print(f"  baseline {robot_name:4s} {method:26s} {frames / ik_cpu_s:7.0f} frames/s", file=sys.stderr, flush=True)
     Path(out_path).write_text(json.dumps({"summary": summary, "not_run": not_run}, indent=1, sort_keys=True) + "\n")

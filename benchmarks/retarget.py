@@ -241,6 +241,8 @@ def _mean(rows: list[dict], key: str) -> float | None:
 def _cell(key: str, fmt: str, value) -> str:
     if value is None:
         return "-"
+    if value != value:  # NaN: a baseline checkout that does not time this
+        return "n/a"
     if key in CM_KEYS:
         value = 100 * value
     if key in PERCENT_KEYS:
@@ -371,7 +373,7 @@ def _print_against_baseline(baseline: dict, summary: dict, checkout: str) -> Non
     print(f"\nbefore = {checkout} ({baseline['commit'][:7]}{', the filing baseline' if filing else ''}), after = this "
           "checkout (same clips, robots and IK settings, before first); n/a: not run on the baseline")
     rows = [["robot", "method", "IK f/s before", "after", "ratio", "e2e f/s before", "after", "ratio",
-             "non-IK/IK % before", "after", "post-IK/IK % after", "issue target (e2e)"]]
+             "non-IK/IK % before", "after", "post-IK/IK % before", "after", "issue target (e2e)"]]
     for robot_name, per_method in summary.items():
         for method, after in per_method.items():
             before = baseline["summary"].get(robot_name, {}).get(method)
@@ -386,13 +388,14 @@ def _print_against_baseline(baseline: dict, summary: dict, checkout: str) -> Non
             if before is None:
                 reason = baseline["not_run"].get(method, "not run")
                 rows.append([robot_name, method, "n/a", f"{after['fps']:.0f}", "", "n/a", f"{after['fps_end_to_end']:.0f}", "",
-                             "n/a", f"{100 * after['non_ik_share']:.0f}",
+                             "n/a", f"{100 * after['non_ik_share']:.0f}", "n/a",
                              _cell("post_ik_share", "{:.0f}", after.get("post_ik_share")), target or reason])
                 continue
             rows.append([robot_name, method, f"{before['fps']:.0f}", f"{after['fps']:.0f}", f"{after['fps'] / before['fps']:.2f}x",
                          f"{before['fps_end_to_end']:.0f}", f"{after['fps_end_to_end']:.0f}",
                          f"{after['fps_end_to_end'] / before['fps_end_to_end']:.2f}x",
                          f"{100 * before['non_ik_share']:.0f}", f"{100 * after['non_ik_share']:.0f}",
+                         _cell("post_ik_share", "{:.0f}", before.get("post_ik_share")),
                          _cell("post_ik_share", "{:.0f}", after.get("post_ik_share")), target])
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     for row in rows:
