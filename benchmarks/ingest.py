@@ -3,9 +3,10 @@
     python benchmarks/ingest.py [--dir ../shared/data/lafan1] [--repeat 5] [--before REV] [--json FILE]
 
 Every step runs on one core in this process. Each clip is timed in ``--repeat`` rounds after one
-warm-up unit (lazy imports); a round runs every step once, one after the other, so load that comes
-and goes on a shared machine reaches all of them alike, and each step's time is its median over
-the rounds. Rates are given per CPU second of this process (the per-core figure, robust to other
+warm-up unit and one warm-up peer write (lazy imports); a round runs every step once, one after
+the other, starting one step later each round (no step always inherits the same predecessor's
+cache footprint), so load that comes and goes on a shared machine reaches all of them alike, and
+each step's time is its median over the rounds. Rates are given per CPU second of this process (the per-core figure, robust to other
 load) and per wall second. The peer is the PyPI ``bvh`` package (0.3) doing the same parse:
 building its tree and turning every frame's values into a float array (it does no FK, so the
 ratio is generous to it; timed once per clip: it is ~20x slower than ours). Targets (issues 3 and 18): parse + FK >= 100k frames/s per core and
@@ -18,11 +19,13 @@ the ``mcap`` package's own ``Writer`` that write the rest of a ``human.mcap`` as
 the toolkit's chunk size and compression (lz4, :mod:`crossbfm.datasets.mcap_file`): one
 ``add_message`` per frame on the same protobuf payloads (the toolkit's write path before issue 18,
 less its encoding), and "raw mcap", the package's byte rate once no per-message work is left
-(compression, CRC, indexes and file writes): one message per chunk holding the same uncompressed
-chunk bytes as ours (every frame's message record: the payload and its 31-byte framing, which the
-one-message-per-frame file must compress too, and lz4 compresses ~15 % slower than the payloads
-alone). The payloads-only raw run (one message per chunk of the payloads, the target's reference
-before) is printed beside it.
+(compression, CRC, indexes and file writes): one message per chunk holding exactly the
+uncompressed bytes of each of our file's chunks (every frame's message record: the payload and
+its 31-byte framing, which the one-message-per-frame file must compress too). The payloads-only
+raw run (one message per chunk of the payloads alone, the target's reference before) is printed
+beside it. The peers' messages are taken from our file (decompressed chunks, message payloads)
+before the rounds: a peer's time is the ``mcap`` package's work alone, no joining or slicing of
+its input.
 
 End to end is the ingest stage's own clip unit (read, sha256, parse, FK, retargetability check,
 MCAP write). ``--before REV`` also runs the toolkit's steps of git revision ``REV`` (exported to a
@@ -46,6 +49,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import lz4.frame
 import numpy as np
 
 from crossbfm.datasets.bvh import bvh_to_motion, parse_bvh
@@ -66,9 +70,15 @@ def _timed(fn) -> tuple[float, float, object]:
 
 def _median_rounds(steps: dict, repeat: int) -> dict[str, tuple[float, float]]:
     """``{step: (median wall time, median CPU time)}`` [s] over ``repeat`` rounds, each round
-    running every step once, in order."""
-    times = [[_timed(fn)[:2] for fn in steps.values()] for _ in range(repeat)]
-    return {step: tuple(statistics.median(t[i][k] for t in times) for k in (0, 1)) for i, step in enumerate(steps)}
+    running every step once; round ``r`` starts at step ``r`` (mod the step count), so no step
+    always follows the same one (whose cache footprint it would inherit)."""
+    names = list(steps)
+    times: dict[str, list[tuple[float, float]]] = {name: [] for name in names}
+    for round_index in range(repeat):
+        shift = round_index % len(names)
+        for name in names[shift:] + names[:shift]:
+            times[name].append(_timed(steps[name])[:2])
+    return {name: tuple(statistics.median(t[k] for t in times[name]) for k in (0, 1)) for name, _ in steps.items()}
 
 
 def _messages_sha256(path: Path) -> str:
@@ -87,28 +97,21 @@ def _bvh_package_parse(raw: bytes) -> np.ndarray:
     return np.array(bvh.Bvh(raw.decode()).frames, dtype=np.float64)
 
 
-def _frame_records(motion) -> tuple[np.ndarray, np.ndarray]:
-    """The message records of every frame, concatenated, and each record's length, as
-    :func:`write_human_motion` lays them out in its chunks."""
-    from crossbfm.datasets.human_mcap import HUMAN_FRAME, frame_arrays, frame_log_time_ns
-    from crossbfm.datasets.mcap_file import message_records
-    from crossbfm.datasets.mcap_schema import encode_table
+def _file_contents(path: Path) -> tuple[list[bytes], list[bytes]]:
+    """The uncompressed bytes of every chunk of the MCAP file at ``path`` (its message records,
+    framing included) and every message's payload, in file order: what the raw peers write."""
+    from mcap.reader import make_reader
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
 
-    count = motion.num_frames
-    blocks = encode_table(HUMAN_FRAME, count, frame_arrays(motion))
-    log_time_ns = frame_log_time_ns(motion.frame_indices, motion.fps)
-    return message_records(1, np.arange(count), log_time_ns, blocks)
+    from crossbfm.datasets.mcap_file import COMPRESSION
 
-
-def _frame_payloads(records: np.ndarray, lengths: np.ndarray) -> list[bytes]:
-    """The protobuf payload of every frame: its record less the record's framing."""
-    from crossbfm.datasets.mcap_file import MESSAGE_HEADER
-
-    ends = np.cumsum(lengths)
-    return [
-        records[end - n + MESSAGE_HEADER.itemsize : end].tobytes()
-        for end, n in zip(ends.tolist(), lengths.tolist(), strict=True)
-    ]
+    with open(path, "rb") as stream:
+        chunks = [record for record in StreamReader(stream, emit_chunks=True).records if isinstance(record, Chunk)]
+        assert all(chunk.compression == COMPRESSION for chunk in chunks), path
+        stream.seek(0)
+        payloads = [bytes(message.data) for _, _, message in make_reader(stream).iter_messages()]
+    return [lz4.frame.decompress(chunk.data) for chunk in chunks], payloads
 
 
 def _mcap_package_write(path: Path, motion, info: ClipInfo, messages: list[bytes]) -> None:
@@ -140,6 +143,10 @@ def _mcap_package_write(path: Path, motion, info: ClipInfo, messages: list[bytes
     os.replace(tmp_path, path)
 
 
+def _clip_info(path: Path, motion) -> ClipInfo:
+    return ClipInfo(path.stem, "x", 1, 1, motion.fps, motion.num_frames, motion.duration_s, "lafan", path.name, "")
+
+
 def _chunk_pieces(data: bytes) -> list[bytes]:
     """``data`` cut into pieces of the toolkit's chunk size: one message per chunk."""
     from crossbfm.datasets.mcap_io import DEFAULT_CHUNK_SIZE
@@ -168,13 +175,14 @@ def run(folder: Path, repeat: int, with_peers: bool = True) -> dict:
     params = IngestParams(source="lafan", lafan_dir=str(folder))
     with tempfile.TemporaryDirectory() as tmp:
         IngestStage._ingest_clip(params, files[0].stem, files[0], files[0].name, Path(tmp))  # warm-up: lazy imports
+        if with_peers:  # and the peers' (mcap.writer)
+            warm_up = bvh_to_motion(parse_bvh(files[0].read_bytes(), str(files[0])), files[0].stem)
+            _mcap_package_write(Path(tmp) / "peer.mcap", warm_up, _clip_info(files[0], warm_up), [b"warm-up"])
         for path in files:
             raw = path.read_bytes()
             parsed = parse_bvh(raw, str(path))
             motion = bvh_to_motion(parsed, path.stem)
-            info = ClipInfo(
-                path.stem, "x", 1, 1, motion.fps, motion.num_frames, motion.duration_s, "lafan", path.name, ""
-            )
+            info = _clip_info(path, motion)
             unit_dir = Path(tmp) / path.stem
             unit_dir.mkdir()
             clip_steps = {
@@ -184,17 +192,18 @@ def run(folder: Path, repeat: int, with_peers: bool = True) -> dict:
                 "ingest_unit": lambda p=path, d=unit_dir: IngestStage._ingest_clip(params, p.stem, p, p.name, d),
             }
             if with_peers:
-                records, lengths = _frame_records(motion)
-                payloads = _frame_payloads(records, lengths)
+                # the peers' messages are made here, untimed: each peer times the mcap package's work only
+                write_human_motion(Path(tmp) / "human.mcap", motion, info)
+                chunk_records, payloads = _file_contents(Path(tmp) / "human.mcap")
                 payload_bytes += sum(len(p) for p in payloads)
                 peer_file = Path(tmp) / "peer.mcap"
 
                 def peer(messages, m=motion, i=info, t=peer_file):
-                    return lambda: _mcap_package_write(t, m, i, messages())
+                    return lambda: _mcap_package_write(t, m, i, messages)
 
-                clip_steps["mcap_package_per_frame"] = peer(lambda p=payloads: p)
-                clip_steps["mcap_package_raw_payloads"] = peer(lambda p=payloads: _chunk_pieces(b"".join(p)))
-                clip_steps["mcap_package_raw"] = peer(lambda r=records: _chunk_pieces(r.tobytes()))
+                clip_steps["mcap_package_per_frame"] = peer(payloads)
+                clip_steps["mcap_package_raw_payloads"] = peer(_chunk_pieces(b"".join(payloads)))
+                clip_steps["mcap_package_raw"] = peer(chunk_records)
             timings = _median_rounds(clip_steps, repeat)
             if with_peers:  # one run: ~20x slower than ours, its noise changes no conclusion
                 *timings["bvh_package_parse"], peer = _timed(lambda raw=raw: _bvh_package_parse(raw))

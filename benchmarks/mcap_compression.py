@@ -3,7 +3,7 @@
     python benchmarks/mcap_compression.py [--dir ../shared/data/lafan1] [--repeat 5] [--json FILE]
 
 The chunks are the toolkit's own: every real LAFAN1 clip's message records as ``human.mcap``
-holds them (:func:`crossbfm.datasets.mcap_file.message_records`), cut into ``chunk_size`` pieces.
+holds them (:class:`crossbfm.datasets.mcap_file.MessageRecords`), cut into ``chunk_size`` pieces.
 Each codec compresses every chunk and decompresses it again, on one core in this process, median
 of ``--repeat`` rounds per codec. The table gives per CPU second compression and decompression
 rates, and the compressed size as a share of the records (``crc32 only`` is no compression: the
@@ -27,7 +27,7 @@ import zstandard
 
 from crossbfm.datasets.bvh import bvh_to_motion, parse_bvh
 from crossbfm.datasets.human_mcap import HUMAN_FRAME, frame_arrays, frame_log_time_ns
-from crossbfm.datasets.mcap_file import message_records
+from crossbfm.datasets.mcap_file import MessageRecords
 from crossbfm.datasets.mcap_io import DEFAULT_CHUNK_SIZE
 from crossbfm.datasets.mcap_schema import encode_table
 from crossbfm.paths import shared_dir
@@ -54,7 +54,9 @@ def clip_records(folder: Path) -> tuple[list[np.ndarray], int]:
         motion = bvh_to_motion(parse_bvh(path.read_bytes(), str(path)), path.stem)
         blocks = encode_table(HUMAN_FRAME, motion.num_frames, frame_arrays(motion))
         log_time_ns = frame_log_time_ns(motion.frame_indices, motion.fps)
-        records.append(message_records(1, np.arange(motion.num_frames), log_time_ns, blocks)[0])
+        laid_out = MessageRecords(1, np.arange(motion.num_frames), log_time_ns, blocks)
+        records.append(np.empty(int(laid_out.lengths.sum()), np.uint8))
+        laid_out.write_into(0, motion.num_frames, records[-1])
         frames += motion.num_frames
     return records, frames
 

@@ -134,7 +134,7 @@ def test_corrupt_file_raises_input_error(tmp_path: Path, damage: str):
 
 
 def test_fast_row_encoder_matches_protobuf_serializer():
-    from crossbfm.datasets.mcap_file import message_records
+    from crossbfm.datasets.mcap_file import MessageRecords
     from crossbfm.datasets.mcap_io import encode_table
 
     kinds = MessageType(
@@ -161,8 +161,14 @@ def test_fast_row_encoder_matches_protobuf_serializer():
         "f": np.r_[0.0, rng.normal(size=n - 1)],
     }
     blocks = encode_table(kinds, n, arrays)
-    records, lengths = message_records(1, np.arange(n), np.arange(n) * 7, blocks)
-    offsets = np.r_[0, np.cumsum(lengths)]
+    laid_out = MessageRecords(1, np.arange(n), np.arange(n) * 7, blocks)
+    offsets = np.r_[0, np.cumsum(laid_out.lengths)]
+    records = np.empty(offsets[-1], np.uint8)
+    laid_out.write_into(0, n, records)
+    split = np.empty(offsets[-1], np.uint8)  # written in two ranges that cut runs: the same bytes
+    laid_out.write_into(0, 2, split[: offsets[2]])
+    laid_out.write_into(2, n, split[offsets[2] :])
+    assert split.tobytes() == records.tobytes()
     for i in range(n):
         reference = kinds.make(**{k: v[i] for k, v in arrays.items()}).SerializeToString(deterministic=True)
         message = b"".join(cells[i][np.broadcast_to(keep, cells.shape)[i]].tobytes() for cells, keep in blocks)

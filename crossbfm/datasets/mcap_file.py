@@ -4,8 +4,10 @@ The ``mcap`` package's :class:`mcap.writer.Writer` takes one message per call an
 Python calls on each (record framing, index entry, statistics); for per-frame records that is most
 of a stage's write time. :class:`ChunkedMcapFile` writes the same file layout (header, lz4 chunks,
 a message index per channel after each chunk, schemas, channels, statistics, chunk / metadata /
-attachment indexes and summary offsets in the summary, CRCs) but takes a block of message records
-built with numpy (:func:`message_records`) and cuts it into chunks with array arithmetic. Every
+attachment indexes and summary offsets in the summary, CRCs) but takes a block of messages laid
+out with numpy (:class:`MessageRecords`), cuts it into chunks with array arithmetic and writes
+each chunk's records straight into one reused chunk buffer (so they are still in cache when lz4
+and the CRC read them). Every
 record other than messages, message indexes and chunks (framed here field for field as
 ``mcap.records.Chunk`` frames them, so the compressed bytes go to the stream without being copied
 through a record builder) is serialized by ``mcap.records``, so the file is read by ``mcap``'s own
@@ -64,54 +66,74 @@ MESSAGE_HEADER = np.dtype(
 """A message record's framing: opcode, record length, then the message's fixed fields (31 bytes)."""
 
 
-def message_records(
-    channel_id: int, sequence: np.ndarray, log_time_ns: np.ndarray, blocks: Sequence[Block]
-) -> tuple[np.ndarray, np.ndarray]:
-    """MCAP message records of ``T`` messages, concatenated as ``uint8``, and each record's length ``(T,)``.
+class MessageRecords:
+    """MCAP message records of ``T`` messages of one channel, laid out but not yet written:
+    :meth:`write_into` writes those of any range of messages into a caller's buffer (a chunk's).
 
     Message ``i``'s payload is the concatenation over ``blocks`` of ``cells[i][keep[i]]``
-    (:func:`crossbfm.datasets.mcap_schema.encode_table`). Publish time = log time. The records
-    are written once, into one buffer, a run of messages at a time: consecutive messages that keep
-    the same bytes of every block (proto3 leaves out zero scalars, a varint's length changes at
-    powers of 128: a handful of runs per clip) have records of one length, so the run is a
-    rectangle of the buffer, filled block by block with the columns its messages keep.
+    (:func:`crossbfm.datasets.mcap_schema.encode_table`). Publish time = log time. Consecutive
+    messages that keep the same bytes of every block (proto3 leaves out zero scalars, a varint's
+    length changes at powers of 128: a handful of runs per clip) have records of one length, so a
+    run's records are a rectangle of the buffer, filled block by block with the columns its
+    messages keep.
     """
-    count = len(log_time_ns)
-    changed = np.zeros(max(count - 1, 0), bool)  # message i + 1 keeps other bytes than message i
-    for _, keep in blocks:
-        if len(keep) == count and count > 1:  # kept bytes per message: a 1-D pass per byte column
-            for column in keep.T:
+
+    def __init__(self, channel_id: int, sequence: np.ndarray, log_time_ns: np.ndarray, blocks: Sequence[Block]) -> None:
+        count = len(log_time_ns)
+        self.channel_id = channel_id
+        self.sequence = sequence
+        self.log_time_ns = log_time_ns
+        per_message = [len(keep) == count and count > 1 for _, keep in blocks]  # keep varies by message
+        changed = np.zeros(max(count - 1, 0), bool)  # message i + 1 keeps other bytes than message i
+        for (_, keep), varies in zip(blocks, per_message, strict=True):
+            for column in keep.T if varies else ():  # kept bytes per message: a 1-D pass per byte column
                 changed |= column[1:] != column[:-1]
-    edges = np.flatnonzero(changed) + 1
-    bounds = [0, *edges.tolist(), count] if count else [0]
-    runs = []  # (first, stop, [(cells, kept columns: a slice, or a (w,) bool row, kept width)])
-    for first, stop in itertools.pairwise(bounds):
-        kept = []
-        for cells, keep in blocks:
-            row = keep[first if len(keep) == count else 0]
-            width = int(np.count_nonzero(row)) if len(row) > 1 else cells.shape[1] * bool(row[0])
-            if width:  # a varint keeps a prefix of its cells: a slice, no copy
-                kept.append((cells, slice(0, width) if row[:width].all() else row, width))
-        runs.append((first, stop, kept))
-    run_lengths = [MESSAGE_HEADER.itemsize + sum(width for _, _, width in kept) for _, _, kept in runs]
-    lengths = np.repeat(np.array(run_lengths, np.int64), [stop - first for first, stop, _ in runs])
-    records = np.empty(int(lengths.sum()), np.uint8)
-    begin = 0
-    for (first, stop, kept), length in zip(runs, run_lengths, strict=True):
-        rows = records[begin : begin + (stop - first) * length].reshape(stop - first, length)
-        header = rows[:, : MESSAGE_HEADER.itemsize].view(MESSAGE_HEADER)[:, 0]  # the framing, in place
-        header["opcode"] = Opcode.MESSAGE
-        header["length"] = length - 9  # the record's body: after opcode and length
-        header["channel"] = channel_id
-        header["sequence"] = sequence[first:stop]
-        header["log"] = log_time_ns[first:stop]
-        header["publish"] = log_time_ns[first:stop]
-        column = MESSAGE_HEADER.itemsize
-        for cells, columns, width in kept:
-            rows[:, column : column + width] = cells[first:stop, columns]
-            column += width
-        begin += (stop - first) * length
-    return records, lengths
+        edges = np.flatnonzero(changed) + 1
+        self._starts = np.array([0, *edges.tolist()] if count else [0], np.int64)
+        bounds = [*self._starts.tolist(), count] if count else [0]
+        self._runs = []  # (first, stop, record length, [(kept bytes: a (T,) "V<width>" column, width)])
+        for first, stop in itertools.pairwise(bounds):
+            kept = []
+            for (cells, keep), varies in zip(blocks, per_message, strict=True):
+                row = keep[first if len(keep) == count else 0]
+                if len(row) == 1:  # the whole block or none of it
+                    width = cells.shape[1] if row[0] else 0
+                    columns = slice(0, width)
+                else:  # a varint keeps a prefix of its cells: a slice, no copy
+                    width = int(np.count_nonzero(row))
+                    columns = slice(0, width) if row[:width].all() else row
+                if width:  # a message's kept bytes as one element: a copy is one 1-D pass, not a loop per row
+                    kept.append((cells[:, columns].view(f"V{width}")[:, 0], width))
+            self._runs.append((first, stop, MESSAGE_HEADER.itemsize + sum(width for _, width in kept), kept))
+        self.lengths = np.repeat(
+            np.array([length for _, _, length, _ in self._runs], np.int64),
+            [stop - first for first, stop, _, _ in self._runs],
+        )
+        """``(T,)`` each record's length [bytes]."""
+
+    def write_into(self, first: int, stop: int, out: np.ndarray) -> None:
+        """Write the records of messages ``first`` to ``stop - 1`` into ``out`` (``uint8``, exactly
+        their total length), each byte once."""
+        begin = 0
+        run = int(np.searchsorted(self._starts, first, side="right")) - 1
+        while first < stop:
+            run_first, run_stop, length, kept = self._runs[run]
+            a, b = first, min(stop, run_stop)
+            rows = out[begin : begin + (b - a) * length].reshape(b - a, length)
+            # the framing, in place: opcode, the record's body length (after opcode and length) and
+            # channel, one 11-byte constant, then sequence and times
+            prefix = struct.pack("<BQH", Opcode.MESSAGE, length - 9, self.channel_id)
+            rows[:, : len(prefix)].view(f"V{len(prefix)}")[:, 0] = np.void(prefix)
+            header = rows[:, : MESSAGE_HEADER.itemsize].view(MESSAGE_HEADER)[:, 0]
+            header["sequence"] = self.sequence[a:b]
+            header["log"] = self.log_time_ns[a:b]
+            header["publish"] = self.log_time_ns[a:b]
+            column = MESSAGE_HEADER.itemsize
+            for message_bytes, width in kept:
+                rows[:, column : column + width].view(f"V{width}")[:, 0] = message_bytes[a:b]
+                column += width
+            begin += (b - a) * length
+            first, run = b, run + 1
 
 
 class ChunkedMcapFile:
@@ -127,7 +149,8 @@ class ChunkedMcapFile:
         self._attachment_indexes: list[AttachmentIndex] = []
         self._message_counts: dict[int, int] = defaultdict(int)
         self._times: list[tuple[int, int]] = []  # (min, max) log time of each chunk
-        self._pending: list[tuple[int, memoryview, np.ndarray, np.ndarray]] = []  # (channel, records, lengths, times)
+        self._chunk = np.empty(0, np.uint8)  # the records of the chunk being filled: its first _pending_size bytes
+        self._pending: list[tuple[int, np.ndarray, np.ndarray]] = []  # (channel, lengths, log times) per piece
         self._pending_size = 0
         self._metadata_count = self._attachment_count = 0
         stream.write(MAGIC)
@@ -160,21 +183,30 @@ class ChunkedMcapFile:
         self._write_record(channel)
         return channel.id
 
-    def add_messages(self, channel_id: int, records: np.ndarray, lengths: np.ndarray, log_time_ns: np.ndarray) -> None:
-        """Append message records (:func:`message_records`), starting a new chunk past ``chunk_size`` bytes."""
-        self._message_counts[channel_id] += len(lengths)
+    def add_messages(self, records: MessageRecords) -> None:
+        """Append message records, starting a new chunk past ``chunk_size`` bytes.
+
+        Each record is written straight into the chunk being filled: one buffer of about
+        ``chunk_size`` bytes reused for every chunk, so a chunk's records are still in cache when
+        they are compressed and checksummed, and no record is written anywhere else."""
+        lengths = records.lengths
+        self._message_counts[records.channel_id] += len(lengths)
         ends = np.cumsum(lengths)
-        view = memoryview(records)  # chunks take slices of it without copying
+        capacity = self._chunk_size + int(lengths.max(initial=0))  # a chunk ends with the record that crosses chunk_size
         first = 0
         while first < len(lengths):
             # a chunk is closed by the record that takes it past chunk_size (as mcap.writer does)
             base = int(ends[first - 1]) if first else 0
             room = self._chunk_size - self._pending_size
             stop = min(len(lengths), int(np.searchsorted(ends, base + room, side="right")) + 1)
-            self._pending.append(
-                (channel_id, view[base : int(ends[stop - 1])], lengths[first:stop], log_time_ns[first:stop])
-            )
-            self._pending_size += int(ends[stop - 1]) - base
+            size = int(ends[stop - 1]) - base
+            if self._pending_size + size > len(self._chunk):  # the first chunk, or a record past chunk_size
+                grown = np.empty(max(self._pending_size + size, capacity), np.uint8)
+                grown[: self._pending_size] = self._chunk[: self._pending_size]
+                self._chunk = grown
+            records.write_into(first, stop, self._chunk[self._pending_size : self._pending_size + size])
+            self._pending.append((records.channel_id, lengths[first:stop], records.log_time_ns[first:stop]))
+            self._pending_size += size
             first = stop
             if self._pending_size > self._chunk_size:
                 self._finish_chunk()
@@ -182,13 +214,13 @@ class ChunkedMcapFile:
     def _finish_chunk(self) -> None:
         if not self._pending:
             return
-        channel_ids = [channel_id for channel_id, _, _, _ in self._pending]
+        channel_ids = [channel_id for channel_id, _, _ in self._pending]
+        data = self._chunk[: self._pending_size]
         if len(self._pending) == 1:  # the usual chunk: one piece of one add_messages call
-            _, data, lengths, times = self._pending[0]
+            _, lengths, times = self._pending[0]
         else:
-            data = b"".join(records for _, records, _, _ in self._pending)
-            lengths = np.concatenate([n for _, _, n, _ in self._pending])
-            times = np.concatenate([t for _, _, _, t in self._pending])
+            lengths = np.concatenate([n for _, n, _ in self._pending])
+            times = np.concatenate([t for _, _, t in self._pending])
         offsets = np.cumsum(lengths) - lengths
         compressed = lz4.frame.compress(data)
         start_time, end_time = int(times.min()), int(times.max())
@@ -204,7 +236,7 @@ class ChunkedMcapFile:
         if len(set(channel_ids)) == 1:
             messages_of = {channel_ids[0]: slice(None)}
         else:
-            channels = np.repeat(channel_ids, [len(n) for _, _, n, _ in self._pending])
+            channels = np.repeat(channel_ids, [len(n) for _, n, _ in self._pending])
             messages_of = {c: channels == c for c in dict.fromkeys(channel_ids)}  # first-seen order
         index_offsets = {}
         for channel_id, chosen in messages_of.items():

@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from crossbfm.datasets.mcap_file import ChunkedMcapFile, message_records
+from crossbfm.datasets.mcap_file import ChunkedMcapFile, MessageRecords
 from crossbfm.datasets.mcap_schema import SCALAR_KINDS, Block, Field, MessageType, encode_table
 from crossbfm.errors import InputError
 
@@ -102,8 +102,7 @@ class McapWriter:
         channel_id, _ = self._channels[topic]
         first = self._sequence[topic]
         sequence = np.arange(first, first + len(log_time_ns), dtype=np.uint32)
-        records, lengths = message_records(channel_id, sequence, log_time_ns, blocks)
-        self._writer.add_messages(channel_id, records, lengths, log_time_ns)
+        self._writer.add_messages(MessageRecords(channel_id, sequence, log_time_ns, blocks))
         self._sequence[topic] = first + len(log_time_ns)
 
     def write_frames(self, topic: str, log_time_ns: np.ndarray, **arrays: np.ndarray) -> None:

@@ -143,6 +143,11 @@ def _varint_columns(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return cells, kept
 
 
+def _constant_rows(data: bytes, count: int) -> np.ndarray:
+    """``(count, len(data))`` read-only ``uint8`` rows that all are ``data`` (one copy in memory)."""
+    return np.ndarray((count, len(data)), np.uint8, data, strides=(0, 1))
+
+
 Block = tuple[np.ndarray, np.ndarray]
 """``(cells, keep)``: ``(T, w)`` uint8 bytes of one field part and which of them a message holds
 (``keep`` broadcasts to ``cells``: ``(1, 1)`` always, ``(T, 1)`` per message, ``(T, w)`` per byte)."""
@@ -166,24 +171,24 @@ def encode_table(message_type: MessageType, count: int, arrays: Mapping[str, np.
     for name, (number, f) in sorted(((n, fields[n]) for n in arrays), key=lambda item: item[1][0]):
         if f.kind in _FIXED_WIRE:
             wire, dtype = _FIXED_WIRE[f.kind]
-            values = np.ascontiguousarray(np.asarray(arrays[name]).reshape(count, -1), dtype=dtype)
+            values = np.asarray(arrays[name], dtype=dtype).reshape(count, -1)
+            if values.shape[1] > 1 and values.strides[1] != values.itemsize:  # rows may be apart, not their values
+                values = np.ascontiguousarray(values)
             width = values.shape[1] * values.itemsize
-            row_bytes = values.view(np.uint8).reshape(count, width)
+            row_bytes = values.view(np.uint8)  # (count, width), sharing the values' memory
             if f.repeated:
                 if width:
-                    header = np.frombuffer(_varint(number << 3 | 2) + _varint(width), np.uint8)
-                    blocks += [(np.broadcast_to(header, (count, len(header))), always), (row_bytes, always)]
+                    header = _varint(number << 3 | 2) + _varint(width)
+                    blocks += [(_constant_rows(header, count), always), (row_bytes, always)]
             elif values.shape[1] != 1:
                 raise ValueError(f"{message_type.full_name}.{name} is scalar but got {values.shape[1]} values per row")
             else:
                 present = values.view(f"<u{values.itemsize}") != 0  # any bit set: -0.0 is written, as protobuf does
-                tag = np.frombuffer(_varint(number << 3 | wire), np.uint8)
-                blocks += [(np.broadcast_to(tag, (count, len(tag))), present), (row_bytes, present)]
+                blocks += [(_constant_rows(_varint(number << 3 | wire), count), present), (row_bytes, present)]
         elif f.kind in _VARINT_KINDS and not f.repeated:
             values = np.asarray(arrays[name]).reshape(count)
-            tag = np.frombuffer(_varint(number << 3), np.uint8)
             varint, kept = _varint_columns(values)
-            blocks += [(np.broadcast_to(tag, (count, len(tag))), kept[:, :1]), (varint, kept)]
+            blocks += [(_constant_rows(_varint(number << 3), count), kept[:, :1]), (varint, kept)]
         else:
             return None
     return blocks
