@@ -91,11 +91,11 @@ class MessageRecords:
         edges = np.flatnonzero(changed) + 1
         self._starts = np.array([0, *edges.tolist()] if count else [0], np.int64)
         bounds = [*self._starts.tolist(), count] if count else [0]
-        self._runs = []  # (first, stop, record length, [(kept bytes: a (T,) "V<width>" column, width)])
+        self._runs = []  # (first, stop, record length, [(the run's kept bytes: a "V<width>" column, width)])
         for first, stop in itertools.pairwise(bounds):
             kept = []
             for (cells, keep), varies in zip(blocks, per_message, strict=True):
-                row = keep[first if len(keep) == count else 0]
+                row = keep[first if varies else 0]
                 if len(row) == 1:  # the whole block or none of it
                     width = cells.shape[1] if row[0] else 0
                     columns = slice(0, width)
@@ -103,7 +103,7 @@ class MessageRecords:
                     width = int(np.count_nonzero(row))
                     columns = slice(0, width) if row[:width].all() else row
                 if width:  # a message's kept bytes as one element: a copy is one 1-D pass, not a loop per row
-                    kept.append((cells[:, columns].view(f"V{width}")[:, 0], width))
+                    kept.append((cells[first:stop, columns].view(f"V{width}")[:, 0], width))
             self._runs.append((first, stop, MESSAGE_HEADER.itemsize + sum(width for _, width in kept), kept))
         self.lengths = np.repeat(
             np.array([length for _, _, length, _ in self._runs], np.int64),
@@ -118,7 +118,7 @@ class MessageRecords:
         run = int(np.searchsorted(self._starts, first, side="right")) - 1
         while first < stop:
             run_first, run_stop, length, kept = self._runs[run]
-            a, b = first, min(stop, run_stop)
+            a, b = first, min(stop, run_stop)  # messages a to b - 1: the run's a - run_first to b - run_first - 1
             rows = out[begin : begin + (b - a) * length].reshape(b - a, length)
             # the framing, in place: opcode, the record's body length (after opcode and length) and
             # channel, one 11-byte constant, then sequence and times
@@ -130,7 +130,7 @@ class MessageRecords:
             header["publish"] = self.log_time_ns[a:b]
             column = MESSAGE_HEADER.itemsize
             for message_bytes, width in kept:
-                rows[:, column : column + width].view(f"V{width}")[:, 0] = message_bytes[a:b]
+                rows[:, column : column + width].view(f"V{width}")[:, 0] = message_bytes[a - run_first : b - run_first]
                 column += width
             begin += (b - a) * length
             first, run = b, run + 1
@@ -192,7 +192,8 @@ class ChunkedMcapFile:
         lengths = records.lengths
         self._message_counts[records.channel_id] += len(lengths)
         ends = np.cumsum(lengths)
-        capacity = self._chunk_size + int(lengths.max(initial=0))  # a chunk ends with the record that crosses chunk_size
+        # a chunk ends with the record that crosses chunk_size: room for one more record
+        capacity = self._chunk_size + int(lengths.max(initial=0))
         first = 0
         while first < len(lengths):
             # a chunk is closed by the record that takes it past chunk_size (as mcap.writer does)
