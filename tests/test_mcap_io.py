@@ -178,6 +178,41 @@ def test_fast_row_encoder_matches_protobuf_serializer():
     assert encode_table(LATENT, 1, {"robot": np.array(["g1"])}) is None  # strings take the protobuf path
 
 
+def test_records_past_the_chunk_size_and_channels_sharing_a_chunk(tmp_path: Path):
+    """Records longer than a chunk each close their chunk; a short one of another channel shares
+    the next; rows of a wider array (not contiguous) are written as their values."""
+    from mcap.reader import make_reader
+
+    rng = np.random.default_rng(5)
+    wide = rng.normal(size=(5, 80))
+    path = tmp_path / "a.mcap"
+    with McapWriter(path, chunk_size=256) as out:  # every /latent record is ~1.1 KiB
+        out.add_channel("/latent", LATENT)
+        out.add_channel("/other", LATENT)
+        z = rng.normal(size=(5, 256)).astype(np.float32)
+        out.write_frames("/latent", np.arange(3), frame=np.arange(3), z=z[:3], qpos=wide[:3, ::2])
+        out.write("/other", 3, {"frame": 9, "qpos": [1.0]})
+        out.write_frames("/latent", np.arange(3, 5), frame=np.arange(3, 5), z=z[3:], qpos=wide[3:, ::2])
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        chunks = sorted(reader.get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+        messages = [(c.topic, m.log_time, m.sequence) for _, c, m in reader.iter_messages()]
+    assert [len(c.message_index_offsets) for c in chunks] == [1, 1, 1, 2, 1]
+    assert [(c.message_start_time, c.message_end_time) for c in chunks] == [(0, 0), (1, 1), (2, 2), (3, 3), (4, 4)]
+    assert messages == [
+        ("/latent", 0, 0),
+        ("/latent", 1, 1),
+        ("/latent", 2, 2),
+        ("/other", 3, 0),
+        ("/latent", 3, 3),
+        ("/latent", 4, 4),
+    ]
+    with McapReader(path) as mcap_in:
+        arrays = mcap_in.read_arrays("/latent")
+    np.testing.assert_array_equal(arrays["qpos"], wide[:, ::2])
+    np.testing.assert_array_equal(arrays["z"], z)
+
+
 def test_read_arrays_field_selection(tmp_path: Path):
     path = tmp_path / "a.mcap"
     _write(path)
