@@ -78,7 +78,7 @@ def _median_rounds(steps: dict, repeat: int) -> dict[str, tuple[float, float]]:
         shift = round_index % len(names)
         for name in names[shift:] + names[:shift]:
             times[name].append(_timed(steps[name])[:2])
-    return {name: tuple(statistics.median(t[k] for t in times[name]) for k in (0, 1)) for name, _ in steps.items()}
+    return {name: tuple(statistics.median(t[k] for t in times[name]) for k in (0, 1)) for name in names}
 
 
 def _messages_sha256(path: Path) -> str:
