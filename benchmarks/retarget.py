@@ -24,7 +24,8 @@ slip), ``-collision`` (mink's collision-avoidance limit on: self-contacts and it
 
 Speed columns: "frames/s" IK frames per CPU-second, "e2e f/s" frames per CPU-second of the whole
 ``retarget_clip`` call (targets, IK, post-IK pass), "post/IK %" the post-IK pass's CPU time over
-the IK's. ``--baseline DIR ...`` first times the toolkit at each ``DIR`` (a checkout from before a change,
+the IK's (issue #18's target: <= 15 %), "contacts/IK %" the part of it that is the exact self-contact test
+(MuJoCo's ``mj_collision`` on every frame; the pass timed again on the same frames with and without it). ``--baseline DIR ...`` first times the toolkit at each ``DIR`` (a checkout from before a change,
 its package first on ``PYTHONPATH``) by ``_retarget_baseline.py``, which uses only the APIs every
 checkout has (so the filing baseline of issues #14 and #18, a575c5a, runs): the methods with a toolkit
 backend and default target settings, at the same IK settings; then runs here and prints both speeds
@@ -53,6 +54,7 @@ from crossbfm.retarget.base import IKSettings
 from crossbfm.retarget.compare import joint_mae_rad, read_reference_csv
 from crossbfm.retarget.ground import GroundSettings, analyse_human_ground
 from crossbfm.retarget.metrics import FLOATING_M, PENETRATION_M
+from crossbfm.retarget.poses import clip_poses
 from crossbfm.retarget.retargeter import retarget_clip
 from crossbfm.retarget.slip import human_foot_slip_m_s, motion_foot_slip_m_s
 from crossbfm.retarget.targets import TargetSettings, human_heel_points_w
@@ -82,6 +84,7 @@ COLUMNS = (
     ("fps", "frames/s", "{:.0f}"),
     ("fps_end_to_end", "e2e f/s", "{:.0f}"),
     ("post_ik_share", "post/IK %", "{:.0f}"),
+    ("self_contact_share", "contacts/IK %", "{:.0f}"),
     ("key_body_error_mean_m", "key err cm", "{:.1f}"),
     ("key_body_error_elbow_mean_m", "elbow cm", "{:.1f}"),
     ("key_body_error_arm_tip_mean_m", "arm tip cm", "{:.1f}"),
@@ -101,7 +104,7 @@ CM_KEYS = (
     "key_body_error_mean_m", "key_body_error_elbow_mean_m", "key_body_error_arm_tip_mean_m", "lowest_point_m",
     "foot_slip_body_origin_m_s", "foot_slip_contact_point_m_s", "human_toe_slip_m_s", "human_foot_slip_m_s",
 )
-PERCENT_KEYS = ("penetration_frames_share", "floating_frames_share", "post_ik_share")
+PERCENT_KEYS = ("penetration_frames_share", "floating_frames_share", "post_ik_share", "self_contact_share")
 
 
 def _with_sites(robot: RobotModel) -> tuple[object, list[tuple[str, str]]]:
@@ -216,9 +219,21 @@ def run_one(method: str, robot: RobotModel, human, reference: np.ndarray | None)
     # CPU time of the post-IK pass (absent from checkouts that did not time it) and of all but the IK, over the IK's
     metrics["post_ik_share"] = result.timings_s.get("post_ik_cpu_s", float("nan")) / ik_cpu
     metrics["non_ik_share"] = (total_cpu - ik_cpu) / ik_cpu
+    metrics["self_contact_share"] = self_contact_cpu_s(robot, result.motion.qpos) / ik_cpu
     if reference is not None:
         metrics["joint_mae_rad"] = joint_mae_rad(result.motion.joint_pos_rad, reference[:, 7:])
     return metrics
+
+
+def self_contact_cpu_s(robot: RobotModel, qpos: np.ndarray) -> float:
+    """CPU time [s] of the post-IK pass's self-contact test (one ``mj_collision`` a frame) on
+    ``qpos`` ``(T, nq)``: the pass's poses timed again with and without it (the ground shift moves
+    the whole robot, so its self-contacts are those of the pass)."""
+    started = time.process_time()
+    clip_poses(robot, qpos, self_contacts=False)
+    middle = time.process_time()
+    clip_poses(robot, qpos, self_contacts=True)
+    return max(0.0, (time.process_time() - middle) - (middle - started))
 
 
 def _mean(rows: list[dict], key: str) -> float | None:
@@ -231,7 +246,7 @@ def _mean(rows: list[dict], key: str) -> float | None:
         return int(sum(values))
     if key in ("fps", "fps_wall", "fps_end_to_end"):  # frames over time, summed
         return sum(r["frames"] for r in rows) / sum(r["frames"] / r[key] for r in rows)
-    if key in ("post_ik_share", "non_ik_share"):  # time over IK time, both summed
+    if key in ("post_ik_share", "self_contact_share", "non_ik_share"):  # time over IK time, both summed
         return sum(r[key] * r["frames"] / r["fps"] for r in rows) / sum(r["frames"] / r["fps"] for r in rows)
     if key == "key_body_error_max_m":
         return max(values)
@@ -306,9 +321,9 @@ def main(argv: list[str] | None = None) -> int:
             toe_ratio = ours["foot_slip_contact_point_m_s"] / max(ours["human_toe_slip_m_s"], 1e-9)
             foot_ratio = ours["foot_slip_contact_point_m_s"] / max(ours["human_foot_slip_m_s"], 1e-9)
             lines.append([robot_name, "mink / gmr", f"{ours['fps'] / peer['fps']:.1f}x",
-                          f"{ours['fps_end_to_end'] / peer['fps_end_to_end']:.1f}x"] + [""] * 9
+                          f"{ours['fps_end_to_end'] / peer['fps_end_to_end']:.1f}x"] + [""] * 10
                          + [f"{slip_ratio:.2f}x", f"{toe_ratio:.2f}x toe", f"{foot_ratio:.2f}x toe|heel"]
-                         + [""] * (len(COLUMNS) - 14))
+                         + [""] * (len(COLUMNS) - 15))
     widths = [max(len(row[i]) for row in lines) for i in range(len(header))]
     for row in lines:
         print("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)))
