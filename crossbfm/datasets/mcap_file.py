@@ -150,7 +150,7 @@ class ChunkedMcapFile:
         self._message_counts: dict[int, int] = defaultdict(int)
         self._times: list[tuple[int, int]] = []  # (min, max) log time of each chunk
         self._chunk = np.empty(0, np.uint8)  # the records of the chunk being filled: its first _pending_size bytes
-        self._pending: list[tuple[int, np.ndarray, np.ndarray]] = []  # (channel, lengths, log times) per piece
+        self._pending: list[tuple[int, np.ndarray, int, int]] = []  # (channel, index entries, log time range) per piece
         self._pending_size = 0
         self._metadata_count = self._attachment_count = 0
         stream.write(MAGIC)
@@ -188,45 +188,64 @@ class ChunkedMcapFile:
 
         Each record is written straight into the chunk being filled: one buffer of about
         ``chunk_size`` bytes reused for every chunk, so a chunk's records are still in cache when
-        they are compressed and checksummed, and no record is written anywhere else."""
+        they are compressed and checksummed, and no record is written anywhere else.
+
+        Every array pass of the call (where the chunks are cut, each record's message index entry,
+        each piece's log time range) is made before the first record is written: the loop over
+        chunks then only copies, compresses, checksums and writes. numpy's arithmetic, comparison
+        and reduction loops use AVX-512 on CPUs that have it, and on some (Skylake-SP Xeons, this
+        project's machine) the core then runs at a lower clock for a while; among the chunks,
+        such passes slowed lz4 and the CRC of every chunk by 10-25 % (``benchmarks/ingest.py``)."""
         lengths = records.lengths
-        self._message_counts[records.channel_id] += len(lengths)
+        count = len(lengths)
+        self._message_counts[records.channel_id] += count
+        if not count:
+            return
         ends = np.cumsum(lengths)
-        # a chunk ends with the record that crosses chunk_size: room for one more record
-        capacity = self._chunk_size + int(lengths.max(initial=0))
-        first = 0
-        while first < len(lengths):
-            # a chunk is closed by the record that takes it past chunk_size (as mcap.writer does)
+        # the pieces of the chunks this call fills: (first, stop, where the piece starts in its
+        # chunk); a chunk is closed by the record that takes it past chunk_size (as mcap.writer does)
+        pieces = []
+        first, begin = 0, self._pending_size
+        while first < count:
             base = int(ends[first - 1]) if first else 0
-            room = self._chunk_size - self._pending_size
-            stop = min(len(lengths), int(np.searchsorted(ends, base + room, side="right")) + 1)
-            size = int(ends[stop - 1]) - base
-            if self._pending_size + size > len(self._chunk):  # the first chunk, or a record past chunk_size
-                grown = np.empty(max(self._pending_size + size, capacity), np.uint8)
-                grown[: self._pending_size] = self._chunk[: self._pending_size]
-                self._chunk = grown
-            records.write_into(first, stop, self._chunk[self._pending_size : self._pending_size + size])
-            self._pending.append((records.channel_id, lengths[first:stop], records.log_time_ns[first:stop]))
-            self._pending_size += size
+            stop = min(count, int(np.searchsorted(ends, base + self._chunk_size - begin, side="right")) + 1)
+            pieces.append((first, stop, begin))
+            begin += int(ends[stop - 1]) - base
+            begin = 0 if begin > self._chunk_size else begin
             first = stop
-            if self._pending_size > self._chunk_size:
+        firsts = np.array([first for first, _, _ in pieces])
+        starts = ends - lengths  # each record's offset from the call's first record
+        shifts = np.array([begin for _, _, begin in pieces]) - starts[firsts]
+        entries = np.empty((count, 2), "<u8")  # the message index entries: (log time, offset in the chunk)
+        entries[:, 0] = records.log_time_ns
+        entries[:, 1] = starts + np.repeat(shifts, np.diff(np.append(firsts, count)))
+        time_ranges = zip(
+            np.minimum.reduceat(records.log_time_ns, firsts).tolist(),
+            np.maximum.reduceat(records.log_time_ns, firsts).tolist(),
+            strict=True,
+        )
+        capacity = self._chunk_size + int(lengths.max())  # room for the record that crosses chunk_size
+        for (first, stop, begin), (start_time, end_time) in zip(pieces, time_ranges, strict=True):
+            end = begin + int(ends[stop - 1]) - (int(ends[first - 1]) if first else 0)
+            if end > len(self._chunk):  # the first chunk, or a record past chunk_size
+                grown = np.empty(max(end, capacity), np.uint8)
+                grown[:begin] = self._chunk[:begin]
+                self._chunk = grown
+            records.write_into(first, stop, self._chunk[begin:end])
+            self._pending.append((records.channel_id, entries[first:stop], start_time, end_time))
+            self._pending_size = end
+            if end > self._chunk_size:
                 self._finish_chunk()
 
     def _finish_chunk(self) -> None:
         if not self._pending:
             return
-        channel_ids = [channel_id for channel_id, _, _ in self._pending]
         data = self._chunk[: self._pending_size]
-        if len(self._pending) == 1:  # the usual chunk: one piece of one add_messages call
-            _, lengths, times = self._pending[0]
-        else:
-            lengths = np.concatenate([n for _, n, _ in self._pending])
-            times = np.concatenate([t for _, _, t in self._pending])
-        offsets = np.cumsum(lengths) - lengths
         compressed = lz4.frame.compress(data)
-        start_time, end_time = int(times.min()), int(times.max())
         # the Chunk record as mcap.records.Chunk.write frames it, with its compressed bytes written
         # straight to the stream rather than copied through a RecordBuilder
+        start_time = min(start for _, _, start, _ in self._pending)
+        end_time = max(end for _, _, _, end in self._pending)
         compression = COMPRESSION.encode()
         fields = struct.pack("<QQQII", start_time, end_time, len(data), zlib.crc32(data), len(compression))
         fields += compression + struct.pack("<Q", len(compressed))
@@ -234,15 +253,12 @@ class ChunkedMcapFile:
         self._stream.write(struct.pack("<BQ", Opcode.CHUNK, len(fields) + len(compressed)) + fields)
         self._stream.write(compressed)
         index_start = self._stream.tell()
-        if len(set(channel_ids)) == 1:
-            messages_of = {channel_ids[0]: slice(None)}
-        else:
-            channels = np.repeat(channel_ids, [len(n) for _, n, _ in self._pending])
-            messages_of = {c: channels == c for c in dict.fromkeys(channel_ids)}  # first-seen order
+        entries_of: dict[int, list[np.ndarray]] = {}  # channels in first-seen order, entries in chunk order
+        for channel_id, entries, _, _ in self._pending:
+            entries_of.setdefault(channel_id, []).append(entries)
         index_offsets = {}
-        for channel_id, chosen in messages_of.items():
-            entries = np.empty((len(offsets[chosen]), 2), "<u8")  # (log time, offset in the chunk) per message
-            entries[:, 0], entries[:, 1] = times[chosen], offsets[chosen]
+        for channel_id, pieces in entries_of.items():
+            entries = pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
             index_offsets[channel_id] = self._stream.tell()
             self._stream.write(
                 struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + entries.nbytes, channel_id, entries.nbytes)
