@@ -142,8 +142,8 @@ class ChunkedMcapFile:
     def __init__(self, stream: BinaryIO, *, chunk_size: int, profile: str, library: str) -> None:
         self._stream = stream
         self._chunk_size = chunk_size
-        self._schemas: list[Schema] = []
-        self._channels: list[Channel] = []
+        self._schemas: list[bytes] = []  # serialized records, written again in the summary
+        self._channels: list[bytes] = []
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
@@ -156,32 +156,27 @@ class ChunkedMcapFile:
         stream.write(MAGIC)
         self._write_record(Header(profile, library))
 
-    def _write_record(self, record: object) -> tuple[int, int]:
-        """Serialize one ``mcap.records`` record to the stream; returns its offset and length."""
+    def _write_record(self, record: object) -> tuple[int, bytes]:
+        """Serialize one ``mcap.records`` record to the stream; returns its offset and bytes."""
         builder = RecordBuilder()
         record.write(builder)  # type: ignore[attr-defined]
         data = builder.end()
         offset = self._stream.tell()
         self._stream.write(data)
-        return offset, len(data)
+        return offset, data
 
     def add_schema(self, name: str, encoding: str, data: bytes) -> int:
-        schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
-        self._schemas.append(schema)
-        self._write_record(schema)
-        return schema.id
+        schema_id = len(self._schemas) + 1
+        self._schemas.append(self._write_record(Schema(id=schema_id, name=name, encoding=encoding, data=data))[1])
+        return schema_id
 
     def add_channel(self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str]) -> int:
+        channel_id = len(self._channels) + 1
         channel = Channel(
-            id=len(self._channels) + 1,
-            topic=topic,
-            message_encoding=message_encoding,
-            schema_id=schema_id,
-            metadata=metadata,
+            id=channel_id, topic=topic, message_encoding=message_encoding, schema_id=schema_id, metadata=metadata
         )
-        self._channels.append(channel)
-        self._write_record(channel)
-        return channel.id
+        self._channels.append(self._write_record(channel)[1])
+        return channel_id
 
     def add_messages(self, records: MessageRecords) -> None:
         """Append message records, starting a new chunk past ``chunk_size`` bytes.
@@ -281,19 +276,19 @@ class ChunkedMcapFile:
         self._pending, self._pending_size = [], 0
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
-        offset, length = self._write_record(Metadata(name=name, metadata=data))
-        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+        offset, record = self._write_record(Metadata(name=name, metadata=data))
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=len(record), name=name))
         self._metadata_count += 1
 
     def add_attachment(self, name: str, data: bytes, media_type: str, log_time_ns: int, create_time_ns: int) -> None:
         attachment = Attachment(
             create_time=create_time_ns, log_time=log_time_ns, name=name, media_type=media_type, data=data
         )
-        offset, length = self._write_record(attachment)
+        offset, record = self._write_record(attachment)
         self._attachment_indexes.append(
             AttachmentIndex(
                 offset=offset,
-                length=length,
+                length=len(record),
                 create_time=create_time_ns,
                 log_time=log_time_ns,
                 data_size=len(data),
@@ -321,7 +316,7 @@ class ChunkedMcapFile:
             message_end_time=max((t for _, t in self._times), default=0),
             schema_count=len(self._schemas),
         )
-        groups = (
+        groups = (  # schemas and channels: the bytes written in the data section
             (Opcode.SCHEMA, self._schemas),
             (Opcode.CHANNEL, self._channels),
             (Opcode.STATISTICS, [statistics]),
@@ -332,7 +327,10 @@ class ChunkedMcapFile:
         for opcode, records in groups:
             group_start = builder.count
             for record in records:
-                record.write(builder)
+                if isinstance(record, bytes):
+                    builder.write(record)
+                else:
+                    record.write(builder)
             offsets.append(SummaryOffset(opcode, summary_start + group_start, builder.count - group_start))
         summary_offset_start = summary_start + builder.count
         for offset in offsets:
