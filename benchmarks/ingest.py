@@ -1,18 +1,13 @@
 """Ingest throughput on real LAFAN1 clips: parse, FK and MCAP write [frames/s], against the ``bvh`` package.
 
-    python benchmarks/ingest.py [--dir ../shared/data/lafan1] [--repeat 5] [--settle-ms 10] [--before REV] [--json FILE]
+    python benchmarks/ingest.py [--dir ../shared/data/lafan1] [--repeat 5] [--before REV] [--json FILE]
 
 Every step runs on one core in this process. Each clip is timed in ``--repeat`` rounds after one
 warm-up unit and one warm-up peer write (lazy imports); a round runs every step once, one after
 the other, starting one step later each round, so load that comes and goes on a shared machine
-reaches all of them alike, and each step's time is its median over the rounds. A rotation keeps
-each step's predecessor (step ``k`` follows step ``k - 1`` in every round but one), so every
-timed step starts after an idle of ``--settle-ms`` (10 ms; not timed): none inherits the clock of
-the step before. On CPUs that lower the core's clock for a while after AVX-512 code (this
-machine's Skylake-SP Xeon; numpy's loops use AVX-512), without it the toolkit's MCAP write, which
-follows FK (numpy throughout), ran at a lower clock than the raw mcap peer, which follows the
-other raw peer (pure Python): measured, ours / raw 0.78 without the idle against 0.87 with it
-(same code, one run each, load 1.4). Rates are given per CPU second of this process (the per-core figure, robust to other
+reaches all of them alike, and each step's time is its median over the rounds. (A rotation moves
+each step's place in the round, not its predecessor: step ``k`` follows step ``k - 1`` in every
+round but the one it starts: the MCAP write follows FK, the raw peer the other raw peer.) Rates are given per CPU second of this process (the per-core figure, robust to other
 load) and per wall second. The peer is the PyPI ``bvh`` package (0.3) doing the same parse:
 building its tree and turning every frame's values into a float array (it does no FK, so the
 ratio is generous to it; timed once per clip: it is ~20x slower than ours). Targets (issues 3 and 18): parse + FK >= 100k frames/s per core and
@@ -74,17 +69,15 @@ def _timed(fn) -> tuple[float, float, object]:
     return time.perf_counter() - start_wall, time.process_time() - start_cpu, result
 
 
-def _median_rounds(steps: dict, repeat: int, settle_s: float) -> dict[str, tuple[float, float]]:
+def _median_rounds(steps: dict, repeat: int) -> dict[str, tuple[float, float]]:
     """``{step: (median wall time, median CPU time)}`` [s] over ``repeat`` rounds, each round
-    running every step once; round ``r`` starts at step ``r`` (mod the step count), and every step
-    starts after ``settle_s`` seconds idle (not timed), so none runs at the clock the step before
-    left (a core slowed by AVX-512 code takes about a millisecond to speed up again)."""
+    running every step once; round ``r`` starts at step ``r`` (mod the step count), so a step's
+    place in the round changes from round to round."""
     names = list(steps)
     times: dict[str, list[tuple[float, float]]] = {name: [] for name in names}
     for round_index in range(repeat):
         shift = round_index % len(names)
         for name in names[shift:] + names[:shift]:
-            time.sleep(settle_s)
             times[name].append(_timed(steps[name])[:2])
     return {name: tuple(statistics.median(t[k] for t in times[name]) for k in (0, 1)) for name in names}
 
@@ -173,7 +166,7 @@ def _clip_files(folder: Path) -> list[Path]:
     return files
 
 
-def run(folder: Path, repeat: int, settle_ms: float, with_peers: bool = True) -> dict:
+def run(folder: Path, repeat: int, with_peers: bool = True) -> dict:
     files = _clip_files(folder)
     steps = TOOLKIT_STEPS + (PEER_STEPS if with_peers else ())
     wall = dict.fromkeys(steps, 0.0)
@@ -212,7 +205,7 @@ def run(folder: Path, repeat: int, settle_ms: float, with_peers: bool = True) ->
                 clip_steps["mcap_package_per_frame"] = peer(payloads)
                 clip_steps["mcap_package_raw_payloads"] = peer(_chunk_pieces(b"".join(payloads)))
                 clip_steps["mcap_package_raw"] = peer(chunk_records)
-            timings = _median_rounds(clip_steps, repeat, settle_ms / 1e3)
+            timings = _median_rounds(clip_steps, repeat)
             if with_peers:  # one run: ~20x slower than ours, its noise changes no conclusion
                 *timings["bvh_package_parse"], peer = _timed(lambda raw=raw: _bvh_package_parse(raw))
                 assert np.allclose(peer, parsed.values), path  # both parsed the same numbers
@@ -235,7 +228,6 @@ def run(folder: Path, repeat: int, settle_ms: float, with_peers: bool = True) ->
         "clips": len(files),
         "frames": frames,
         "repeat": repeat,
-        "settle_ms": settle_ms,
         "load_average_1min": os.getloadavg()[0],
         "cpu_count": os.cpu_count(),
         "cpu_seconds": cpu,
@@ -260,7 +252,7 @@ def run(folder: Path, repeat: int, settle_ms: float, with_peers: bool = True) ->
     return result
 
 
-def run_revision(revision: str, folder: Path, repeat: int, settle_ms: float) -> dict:
+def run_revision(revision: str, folder: Path, repeat: int) -> dict:
     """This benchmark's toolkit steps on the ``crossbfm`` package of git revision ``revision``."""
     repo = Path(__file__).resolve().parents[1]
     archive = subprocess.run(
@@ -274,7 +266,6 @@ def run_revision(revision: str, folder: Path, repeat: int, settle_ms: float) -> 
         out = Path(tmp) / "result.json"
         env = {**os.environ, "PYTHONPATH": tmp}
         command = [sys.executable, __file__, "--dir", str(folder), "--repeat", str(repeat), "--json", str(out)]
-        command += ["--settle-ms", str(settle_ms)]
         subprocess.run(command + ["--toolkit-only"], env=env, check=True, stdout=subprocess.DEVNULL)
         return json.loads(out.read_text())
 
@@ -287,7 +278,6 @@ def print_table(result: dict, before: dict | None = None) -> None:
     peer = fps["bvh_package_parse"]
     title = (
         f"ingest on {result['clips']} LAFAN1 clips, {result['frames']} frames, one core, median of {result['repeat']} "
-        f"rounds, each step after {result['settle_ms']:g} ms idle "
         f"(load avg {result['load_average_1min']:.1f} on {result['cpu_count']} cpus"
     )
     title += f"; before: {before['load_average_1min']:.1f})" if before else ")"
@@ -342,17 +332,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dir", type=Path, default=shared_dir() / "data" / "lafan1")
     parser.add_argument("--repeat", type=int, default=5, help="rounds per clip (each step's median is taken)")
-    parser.add_argument("--settle-ms", type=float, default=10.0, help="idle before each timed step [ms] (0: none)")
     parser.add_argument("--before", metavar="REV", help="also run the toolkit steps of this git revision")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     parser.add_argument("--toolkit-only", action="store_true", help=argparse.SUPPRESS)  # the --before subprocess
     args = parser.parse_args()
     if args.toolkit_only:
-        result = run(args.dir, args.repeat, args.settle_ms, with_peers=False)
+        result = run(args.dir, args.repeat, with_peers=False)
     else:
         _clip_files(args.dir)
-        before = run_revision(args.before, args.dir, args.repeat, args.settle_ms) if args.before else None
-        result = run(args.dir, args.repeat, args.settle_ms)
+        before = run_revision(args.before, args.dir, args.repeat) if args.before else None
+        result = run(args.dir, args.repeat)
         print_table(result, before)
         if before:
             result["before"] = {"revision": args.before, **before}

@@ -213,6 +213,55 @@ def test_records_past_the_chunk_size_and_channels_sharing_a_chunk(tmp_path: Path
     np.testing.assert_array_equal(arrays["z"], z)
 
 
+def test_message_index_entries_point_at_their_records(tmp_path: Path):
+    """Chunks shared by pieces of several calls and channels, log times out of order: each chunk's
+    message index of a channel lists that channel's records in chunk order as (log time, offset of
+    the record in the decompressed chunk), and the chunk holds its records' time range."""
+    import struct
+
+    import lz4.frame
+    from mcap.records import Chunk, MessageIndex
+    from mcap.stream_reader import StreamReader
+
+    rng = np.random.default_rng(7)
+    path = tmp_path / "a.mcap"
+    with McapWriter(path, chunk_size=3000) as out:  # a /latent record is ~1.1 KiB: 2-3 per chunk
+        out.add_channel("/latent", LATENT)
+        out.add_channel("/other", LATENT)
+        for call in range(4):
+            times = rng.permutation(100)[:5] + 100 * call
+            out.write_frames("/latent", times, frame=times, z=rng.normal(size=(5, 256)).astype(np.float32))
+            out.write_frames("/other", times[:2] + 1, frame=times[:2], qpos=rng.normal(size=(2, 3)))
+    with open(path, "rb") as f:
+        records = list(StreamReader(f, emit_chunks=True, validate_crcs=True).records)
+    indexes_of_chunk: list[dict[int, list[tuple[int, int]]]] = []
+    walked = []  # per chunk: (channel, log time, offset) of each record, read from its bytes
+    for record in records:
+        if isinstance(record, Chunk):
+            data = lz4.frame.decompress(record.data)
+            offset, chunk_records = 0, []
+            while offset < len(data):
+                opcode, length, channel, _, log_time = struct.unpack_from("<BQHIQ", data, offset)
+                assert opcode == 0x05
+                chunk_records.append((channel, log_time, offset))
+                offset += 9 + length
+            assert (record.message_start_time, record.message_end_time) == (
+                min(t for _, t, _ in chunk_records),
+                max(t for _, t, _ in chunk_records),
+            )
+            walked.append(chunk_records)
+            indexes_of_chunk.append({})
+        elif isinstance(record, MessageIndex):
+            indexes_of_chunk[-1][record.channel_id] = list(record.records)
+    assert sum(len(c) for c in walked) == 4 * (5 + 2)
+    assert any(len({c for c, _, _ in chunk}) == 2 for chunk in walked)  # channels sharing a chunk
+    for chunk_records, indexes in zip(walked, indexes_of_chunk, strict=True):
+        channels = list(dict.fromkeys(c for c, _, _ in chunk_records))
+        assert list(indexes) == channels  # first-seen order
+        for channel in channels:
+            assert indexes[channel] == [(t, o) for c, t, o in chunk_records if c == channel]
+
+
 def test_read_arrays_field_selection(tmp_path: Path):
     path = tmp_path / "a.mcap"
     _write(path)
