@@ -189,10 +189,10 @@ class ChunkedMcapFile:
         each piece's log time range) is made before the first record is written, so the loop over
         chunks only copies, compresses, checksums and writes. numpy's arithmetic, comparison and
         reduction loops use AVX-512 where the CPU has it, and some CPUs (Skylake-SP Xeons, as on
-        this project's machine) then run the core at a lower clock for about a millisecond: with
-        such passes between chunks (each chunk's offsets, time range), lz4 took 1.09-1.26x and the
-        CRC 1.07-1.36x the time the ``mcap`` package takes on the same bytes in the same process,
-        and 1.01-1.09x / 0.99-1.03x without (a 3,945-frame clip, 3 runs each, load 0.5-0.8)."""
+        this project's machine) then run the core at a lower clock for a while: with such passes
+        between chunks (each chunk's offsets, time range), lz4 took 1.09-1.26x and the CRC
+        1.20-1.36x the time the ``mcap`` package takes on the same bytes in the same process, and
+        1.01-1.09x / 0.99-1.03x without (a 3,945-frame clip, 3 runs each, load 0.5-0.8)."""
         lengths = records.lengths
         count = len(lengths)
         self._message_counts[records.channel_id] += count
