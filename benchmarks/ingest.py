@@ -4,9 +4,10 @@
 
 Every step runs on one core in this process. Each clip is timed in ``--repeat`` rounds after one
 warm-up unit and one warm-up peer write (lazy imports); a round runs every step once, one after
-the other, starting one step later each round (no step always inherits the same predecessor's
-cache footprint), so load that comes and goes on a shared machine reaches all of them alike, and
-each step's time is its median over the rounds. Rates are given per CPU second of this process (the per-core figure, robust to other
+the other, starting one step later each round, so load that comes and goes on a shared machine
+reaches all of them alike, and each step's time is its median over the rounds. (A rotation moves
+each step's place in the round, not its predecessor: step ``k`` follows step ``k - 1`` in every
+round but the one it starts: the MCAP write follows FK, the raw peer the other raw peer.) Rates are given per CPU second of this process (the per-core figure, robust to other
 load) and per wall second. The peer is the PyPI ``bvh`` package (0.3) doing the same parse:
 building its tree and turning every frame's values into a float array (it does no FK, so the
 ratio is generous to it; timed once per clip: it is ~20x slower than ours). Targets (issues 3 and 18): parse + FK >= 100k frames/s per core and
@@ -70,8 +71,8 @@ def _timed(fn) -> tuple[float, float, object]:
 
 def _median_rounds(steps: dict, repeat: int) -> dict[str, tuple[float, float]]:
     """``{step: (median wall time, median CPU time)}`` [s] over ``repeat`` rounds, each round
-    running every step once; round ``r`` starts at step ``r`` (mod the step count), so no step
-    always follows the same one (whose cache footprint it would inherit)."""
+    running every step once; round ``r`` starts at step ``r`` (mod the step count), so a step's
+    place in the round changes from round to round."""
     names = list(steps)
     times: dict[str, list[tuple[float, float]]] = {name: [] for name in names}
     for round_index in range(repeat):

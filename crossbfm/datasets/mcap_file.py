@@ -142,89 +142,105 @@ class ChunkedMcapFile:
     def __init__(self, stream: BinaryIO, *, chunk_size: int, profile: str, library: str) -> None:
         self._stream = stream
         self._chunk_size = chunk_size
-        self._schemas: list[Schema] = []
-        self._channels: list[Channel] = []
+        self._schemas: list[bytes] = []  # serialized records, written again in the summary
+        self._channels: list[bytes] = []
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
         self._message_counts: dict[int, int] = defaultdict(int)
         self._times: list[tuple[int, int]] = []  # (min, max) log time of each chunk
         self._chunk = np.empty(0, np.uint8)  # the records of the chunk being filled: its first _pending_size bytes
-        self._pending: list[tuple[int, np.ndarray, np.ndarray]] = []  # (channel, lengths, log times) per piece
+        self._pending: list[tuple[int, np.ndarray, int, int]] = []  # (channel, index entries, log time range) per piece
         self._pending_size = 0
         self._metadata_count = self._attachment_count = 0
         stream.write(MAGIC)
         self._write_record(Header(profile, library))
 
-    def _write_record(self, record: object) -> tuple[int, int]:
-        """Serialize one ``mcap.records`` record to the stream; returns its offset and length."""
+    def _write_record(self, record: object) -> tuple[int, bytes]:
+        """Serialize one ``mcap.records`` record to the stream; returns its offset and bytes."""
         builder = RecordBuilder()
         record.write(builder)  # type: ignore[attr-defined]
         data = builder.end()
         offset = self._stream.tell()
         self._stream.write(data)
-        return offset, len(data)
+        return offset, data
 
     def add_schema(self, name: str, encoding: str, data: bytes) -> int:
-        schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
-        self._schemas.append(schema)
-        self._write_record(schema)
-        return schema.id
+        schema_id = len(self._schemas) + 1
+        self._schemas.append(self._write_record(Schema(id=schema_id, name=name, encoding=encoding, data=data))[1])
+        return schema_id
 
     def add_channel(self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str]) -> int:
+        channel_id = len(self._channels) + 1
         channel = Channel(
-            id=len(self._channels) + 1,
-            topic=topic,
-            message_encoding=message_encoding,
-            schema_id=schema_id,
-            metadata=metadata,
+            id=channel_id, topic=topic, message_encoding=message_encoding, schema_id=schema_id, metadata=metadata
         )
-        self._channels.append(channel)
-        self._write_record(channel)
-        return channel.id
+        self._channels.append(self._write_record(channel)[1])
+        return channel_id
 
     def add_messages(self, records: MessageRecords) -> None:
         """Append message records, starting a new chunk past ``chunk_size`` bytes.
 
         Each record is written straight into the chunk being filled: one buffer of about
         ``chunk_size`` bytes reused for every chunk, so a chunk's records are still in cache when
-        they are compressed and checksummed, and no record is written anywhere else."""
+        they are compressed and checksummed, and no record is written anywhere else.
+
+        Every array pass of the call (where the chunks are cut, each record's message index entry,
+        each piece's log time range) is made before the first record is written, so the loop over
+        chunks only copies, compresses, checksums and writes. numpy's arithmetic, comparison and
+        reduction loops use AVX-512 where the CPU has it, and some CPUs (Skylake-SP Xeons, as on
+        this project's machine) then run the core at a lower clock for a while: with such passes
+        between chunks (each chunk's offsets, time range), lz4 took 1.09-1.26x and the CRC
+        1.20-1.36x the time the ``mcap`` package takes on the same bytes in the same process, and
+        1.01-1.09x / 0.99-1.03x without (a 3,945-frame clip, 3 runs each, load 0.5-0.8)."""
         lengths = records.lengths
-        self._message_counts[records.channel_id] += len(lengths)
+        count = len(lengths)
+        self._message_counts[records.channel_id] += count
+        if not count:
+            return
         ends = np.cumsum(lengths)
-        # a chunk ends with the record that crosses chunk_size: room for one more record
-        capacity = self._chunk_size + int(lengths.max(initial=0))
-        first = 0
-        while first < len(lengths):
-            # a chunk is closed by the record that takes it past chunk_size (as mcap.writer does)
+        # the pieces of the chunks this call fills: (first, stop, where the piece starts in its
+        # chunk); a chunk is closed by the record that takes it past chunk_size (as mcap.writer does)
+        pieces = []
+        first, begin = 0, self._pending_size
+        while first < count:
             base = int(ends[first - 1]) if first else 0
-            room = self._chunk_size - self._pending_size
-            stop = min(len(lengths), int(np.searchsorted(ends, base + room, side="right")) + 1)
-            size = int(ends[stop - 1]) - base
-            if self._pending_size + size > len(self._chunk):  # the first chunk, or a record past chunk_size
-                grown = np.empty(max(self._pending_size + size, capacity), np.uint8)
-                grown[: self._pending_size] = self._chunk[: self._pending_size]
-                self._chunk = grown
-            records.write_into(first, stop, self._chunk[self._pending_size : self._pending_size + size])
-            self._pending.append((records.channel_id, lengths[first:stop], records.log_time_ns[first:stop]))
-            self._pending_size += size
+            stop = min(count, int(np.searchsorted(ends, base + self._chunk_size - begin, side="right")) + 1)
+            pieces.append((first, stop, begin))
+            begin += int(ends[stop - 1]) - base
+            begin = 0 if begin > self._chunk_size else begin
             first = stop
-            if self._pending_size > self._chunk_size:
+        firsts = np.array([first for first, _, _ in pieces])
+        starts = ends - lengths  # each record's offset from the call's first record
+        shifts = np.array([begin for _, _, begin in pieces]) - starts[firsts]
+        entries = np.empty((count, 2), "<u8")  # the message index entries: (log time, offset in the chunk)
+        entries[:, 0] = records.log_time_ns
+        entries[:, 1] = starts + np.repeat(shifts, np.diff(np.append(firsts, count)))
+        time_ranges = zip(
+            np.minimum.reduceat(records.log_time_ns, firsts).tolist(),
+            np.maximum.reduceat(records.log_time_ns, firsts).tolist(),
+            strict=True,
+        )
+        capacity = self._chunk_size + int(lengths.max())  # room for the record that crosses chunk_size
+        for (first, stop, begin), (start_time, end_time) in zip(pieces, time_ranges, strict=True):
+            end = begin + int(ends[stop - 1]) - (int(ends[first - 1]) if first else 0)
+            if end > len(self._chunk):  # the first chunk, or a record past chunk_size
+                grown = np.empty(max(end, capacity), np.uint8)
+                grown[:begin] = self._chunk[:begin]
+                self._chunk = grown
+            records.write_into(first, stop, self._chunk[begin:end])
+            self._pending.append((records.channel_id, entries[first:stop], start_time, end_time))
+            self._pending_size = end
+            if end > self._chunk_size:
                 self._finish_chunk()
 
     def _finish_chunk(self) -> None:
         if not self._pending:
             return
-        channel_ids = [channel_id for channel_id, _, _ in self._pending]
         data = self._chunk[: self._pending_size]
-        if len(self._pending) == 1:  # the usual chunk: one piece of one add_messages call
-            _, lengths, times = self._pending[0]
-        else:
-            lengths = np.concatenate([n for _, n, _ in self._pending])
-            times = np.concatenate([t for _, _, t in self._pending])
-        offsets = np.cumsum(lengths) - lengths
         compressed = lz4.frame.compress(data)
-        start_time, end_time = int(times.min()), int(times.max())
+        start_time = min(start for _, _, start, _ in self._pending)
+        end_time = max(end for _, _, _, end in self._pending)
         # the Chunk record as mcap.records.Chunk.write frames it, with its compressed bytes written
         # straight to the stream rather than copied through a RecordBuilder
         compression = COMPRESSION.encode()
@@ -234,15 +250,12 @@ class ChunkedMcapFile:
         self._stream.write(struct.pack("<BQ", Opcode.CHUNK, len(fields) + len(compressed)) + fields)
         self._stream.write(compressed)
         index_start = self._stream.tell()
-        if len(set(channel_ids)) == 1:
-            messages_of = {channel_ids[0]: slice(None)}
-        else:
-            channels = np.repeat(channel_ids, [len(n) for _, n, _ in self._pending])
-            messages_of = {c: channels == c for c in dict.fromkeys(channel_ids)}  # first-seen order
+        entries_of: dict[int, list[np.ndarray]] = {}  # channels in first-seen order, entries in chunk order
+        for channel_id, entries, _, _ in self._pending:
+            entries_of.setdefault(channel_id, []).append(entries)
         index_offsets = {}
-        for channel_id, chosen in messages_of.items():
-            entries = np.empty((len(offsets[chosen]), 2), "<u8")  # (log time, offset in the chunk) per message
-            entries[:, 0], entries[:, 1] = times[chosen], offsets[chosen]
+        for channel_id, pieces in entries_of.items():
+            entries = pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
             index_offsets[channel_id] = self._stream.tell()
             self._stream.write(
                 struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + entries.nbytes, channel_id, entries.nbytes)
@@ -265,19 +278,19 @@ class ChunkedMcapFile:
         self._pending, self._pending_size = [], 0
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
-        offset, length = self._write_record(Metadata(name=name, metadata=data))
-        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+        offset, record = self._write_record(Metadata(name=name, metadata=data))
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=len(record), name=name))
         self._metadata_count += 1
 
     def add_attachment(self, name: str, data: bytes, media_type: str, log_time_ns: int, create_time_ns: int) -> None:
         attachment = Attachment(
             create_time=create_time_ns, log_time=log_time_ns, name=name, media_type=media_type, data=data
         )
-        offset, length = self._write_record(attachment)
+        offset, record = self._write_record(attachment)
         self._attachment_indexes.append(
             AttachmentIndex(
                 offset=offset,
-                length=length,
+                length=len(record),
                 create_time=create_time_ns,
                 log_time=log_time_ns,
                 data_size=len(data),
@@ -305,7 +318,7 @@ class ChunkedMcapFile:
             message_end_time=max((t for _, t in self._times), default=0),
             schema_count=len(self._schemas),
         )
-        groups = (
+        groups = (  # schemas and channels: the bytes written in the data section
             (Opcode.SCHEMA, self._schemas),
             (Opcode.CHANNEL, self._channels),
             (Opcode.STATISTICS, [statistics]),
@@ -316,7 +329,10 @@ class ChunkedMcapFile:
         for opcode, records in groups:
             group_start = builder.count
             for record in records:
-                record.write(builder)
+                if isinstance(record, bytes):
+                    builder.write(record)
+                else:
+                    record.write(builder)
             offsets.append(SummaryOffset(opcode, summary_start + group_start, builder.count - group_start))
         summary_offset_start = summary_start + builder.count
         for offset in offsets:
