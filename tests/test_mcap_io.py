@@ -213,6 +213,25 @@ def test_records_past_the_chunk_size_and_channels_sharing_a_chunk(tmp_path: Path
     np.testing.assert_array_equal(arrays["z"], z)
 
 
+def test_a_table_of_no_rows_writes_a_channel_without_messages(tmp_path: Path):
+    """``write_frames`` with zero rows (repeated fields of shape ``(0, n)``) by the fast encoder and
+    by the protobuf path (a string field) leaves the channel empty, and the file reads."""
+    path = tmp_path / "a.mcap"
+    with McapWriter(path) as out:
+        out.add_channel("/latent", LATENT)
+        out.add_channel("/named", LATENT)
+        out.write_frames(
+            "/latent", np.zeros(0, np.int64), frame=np.zeros(0, np.int64), z=np.zeros((0, 256)), qpos=np.zeros((0, 3))
+        )
+        out.write_frames("/named", np.zeros(0, np.int64), robot=np.zeros(0, str), qpos=np.zeros((0, 3)))
+        out.write_frames("/latent", np.array([7]), frame=np.array([7]), z=np.ones((1, 256)), qpos=np.ones((1, 3)))
+    with McapReader(path) as mcap_in:
+        assert mcap_in.message_count("/named") == 0
+        assert mcap_in.read_arrays("/named")["log_time_ns"].shape == (0,)
+        arrays = mcap_in.read_arrays("/latent")
+    assert arrays["log_time_ns"].tolist() == [7] and arrays["qpos"].tolist() == [[1.0, 1.0, 1.0]]
+
+
 def test_message_index_entries_point_at_their_records(tmp_path: Path):
     """Chunks shared by pieces of several calls and channels, log times out of order: each chunk's
     message index of a channel lists that channel's records in chunk order as (log time, offset of

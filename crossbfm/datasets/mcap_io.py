@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from crossbfm.datasets.mcap_file import ChunkedMcapFile, MessageRecords
-from crossbfm.datasets.mcap_schema import SCALAR_KINDS, Block, Field, MessageType, encode_table
+from crossbfm.datasets.mcap_schema import SCALAR_KINDS, Block, Field, MessageType, encode_table, table_rows
 from crossbfm.errors import InputError
 
 __all__ = ["SCALAR_KINDS", "Field", "McapReader", "McapWriter", "MessageType", "encode_table"]
@@ -124,7 +124,7 @@ class McapWriter:
             return
         repeated = {f.name for f in message_type.fields if f.repeated}
         columns = {
-            name: (np.asarray(v).reshape(count, -1).tolist() if name in repeated else np.asarray(v).tolist())
+            name: (table_rows(np.asarray(v), count).tolist() if name in repeated else np.asarray(v).tolist())
             for name, v in arrays.items()
         }
         for i, t in enumerate(times.tolist()):

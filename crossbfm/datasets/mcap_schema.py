@@ -9,6 +9,7 @@ stores in each channel's schema record, a message class, and the equivalent ``.p
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import cached_property
@@ -153,6 +154,12 @@ Block = tuple[np.ndarray, np.ndarray]
 (``keep`` broadcasts to ``cells``: ``(1, 1)`` always, ``(T, 1)`` per message, ``(T, w)`` per byte)."""
 
 
+def table_rows(values: np.ndarray, count: int) -> np.ndarray:
+    """``values`` as ``(count, values per row)``; a table of no rows keeps its row width (numpy
+    cannot infer a ``-1`` dimension of an empty array)."""
+    return values.reshape(count, -1) if count else values.reshape(0, math.prod(values.shape[1:]))
+
+
 def encode_table(message_type: MessageType, count: int, arrays: Mapping[str, np.ndarray]) -> list[Block] | None:
     """Protobuf wire bytes of ``count`` messages built from column arrays, or ``None`` when unsupported.
 
@@ -171,7 +178,7 @@ def encode_table(message_type: MessageType, count: int, arrays: Mapping[str, np.
     for name, (number, f) in sorted(((n, fields[n]) for n in arrays), key=lambda item: item[1][0]):
         if f.kind in _FIXED_WIRE:
             wire, dtype = _FIXED_WIRE[f.kind]
-            values = np.asarray(arrays[name], dtype=dtype).reshape(count, -1)
+            values = table_rows(np.asarray(arrays[name], dtype=dtype), count)
             if values.shape[1] > 1 and values.strides[1] != values.itemsize:  # rows may be apart, not their values
                 values = np.ascontiguousarray(values)
             width = values.shape[1] * values.itemsize
