@@ -59,7 +59,7 @@ def main(spec_path: str, out_path: str) -> int:
                 result = retarget_clip(human, robot, backend=spec["methods"][method]["backend"], settings=ik_settings)
                 total_cpu_s += time.process_time() - started_cpu
                 ik_cpu_s += result.timings_s["ik_cpu_s"]
-                post_ik_cpu_s += result.timings_s.get("post_ik_cpu_s", float("nan"))  # timed since stop 24
+                post_ik_cpu_s += result.timings_s.get("post_ik_cpu_s", float("nan"))  # NaN where the checkout does not time the pass
                 frames += human.num_frames
             summary.setdefault(robot_name, {})[method] = {
                 "fps": frames / ik_cpu_s,

@@ -199,20 +199,19 @@ class ChunkedMcapFile:
         if not count:
             return
         ends = np.cumsum(lengths)
-        # the pieces of the chunks this call fills: (first, stop, where the piece starts in its
-        # chunk); a chunk is closed by the record that takes it past chunk_size (as mcap.writer does)
+        # the pieces of the chunks this call fills: (first, stop, where the piece begins and ends in
+        # its chunk); a chunk is closed by the record that takes it past chunk_size (as mcap.writer does)
         pieces = []
         first, begin = 0, self._pending_size
         while first < count:
             base = int(ends[first - 1]) if first else 0
             stop = min(count, int(np.searchsorted(ends, base + self._chunk_size - begin, side="right")) + 1)
-            pieces.append((first, stop, begin))
-            begin += int(ends[stop - 1]) - base
-            begin = 0 if begin > self._chunk_size else begin
-            first = stop
-        firsts = np.array([first for first, _, _ in pieces])
+            end = begin + int(ends[stop - 1]) - base
+            pieces.append((first, stop, begin, end))
+            first, begin = stop, 0 if end > self._chunk_size else end
+        firsts = np.array([first for first, _, _, _ in pieces])
         starts = ends - lengths  # each record's offset from the call's first record
-        shifts = np.array([begin for _, _, begin in pieces]) - starts[firsts]
+        shifts = np.array([begin for _, _, begin, _ in pieces]) - starts[firsts]
         entries = np.empty((count, 2), "<u8")  # the message index entries: (log time, offset in the chunk)
         entries[:, 0] = records.log_time_ns
         entries[:, 1] = starts + np.repeat(shifts, np.diff(np.append(firsts, count)))
@@ -222,8 +221,7 @@ class ChunkedMcapFile:
             strict=True,
         )
         capacity = self._chunk_size + int(lengths.max())  # room for the record that crosses chunk_size
-        for (first, stop, begin), (start_time, end_time) in zip(pieces, time_ranges, strict=True):
-            end = begin + int(ends[stop - 1]) - (int(ends[first - 1]) if first else 0)
+        for (first, stop, begin, end), (start_time, end_time) in zip(pieces, time_ranges, strict=True):
             if end > len(self._chunk):  # the first chunk, or a record past chunk_size
                 grown = np.empty(max(end, capacity), np.uint8)
                 grown[:begin] = self._chunk[:begin]
