@@ -440,7 +440,6 @@ def test_stage_refuses_self_collision_without_mink():
         RetargetStage()._robots(RetargetParams(robots=("g1",), swing_clearance_m=-0.01))
 
 
-
 def test_stage_parameters_default_to_the_library_settings_and_each_reaches_them():
     """The stage's flat parameters restate the settings' defaults (for ``--set retarget.X``): they
     must stay the same numbers, and every one of them must change the settings it is passed to."""
@@ -449,7 +448,8 @@ def test_stage_parameters_default_to_the_library_settings_and_each_reaches_them(
     from crossbfm.stages.retarget import RetargetParams, _settings
 
     defaults = RetargetParams()
-    assert _settings(defaults) == (IKSettings(), GroundSettings(), TargetSettings())
+    settings = _settings(defaults)
+    assert settings == (IKSettings(), GroundSettings(), TargetSettings())
     hints = typing.get_type_hints(RetargetParams)
     for field in dataclasses.fields(RetargetParams):
         if field.name in ("robots", "missing_robots", "backend"):  # what runs, not how
@@ -462,7 +462,8 @@ def test_stage_parameters_default_to_the_library_settings_and_each_reaches_them(
         else:
             changed = next(c for c in typing.get_args(hints[field.name]) if c != value)
         moved = _settings(dataclasses.replace(defaults, **{field.name: changed}))
-        assert moved != _settings(defaults), f"retarget.{field.name} does not reach the retargeter's settings"
+        assert moved != settings, f"retarget.{field.name} does not reach the retargeter's settings"
+
 
 def test_mink_backend_solves_the_qp_of_mink_solve_ik(walk, g1):
     """The backend's box-bounded daqp call gives mink.solve_ik's step with mink's joint and speed limits."""
