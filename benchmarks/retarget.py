@@ -226,7 +226,8 @@ def run_one(method: str, robot: RobotModel, human, reference: np.ndarray | None)
 
 
 def self_contact_cpu_s(robot: RobotModel, qpos: np.ndarray) -> float:
-    """CPU time [s] of the post-IK pass's self-contact test (one ``mj_collision`` a frame) on
+    """CPU time [s] of the post-IK pass's self-contact test (the separating-plane screen, then
+    ``mj_collision`` on the frames it cannot prove free) on
     ``qpos`` ``(T, nq)``: the pass's poses timed again with and without it (the ground shift moves
     the whole robot, so its self-contacts are those of the pass)."""
     started = time.process_time()

@@ -1,8 +1,14 @@
 """The post-IK pass: body and geom poses of every frame of a retargeted clip, and its self-contacts.
 
-One ``mj_kinematics`` and one ``mj_collision`` per frame, each pose array copied into a
-``(T, ...)`` array; everything the metrics read afterwards (key bodies, lowest points, slip) is
-numpy over all frames. Self-contacts are MuJoCo's ``ncon``.
+One ``mj_kinematics`` per frame, each pose array copied into a ``(T, ...)`` array; everything the
+metrics read afterwards (key bodies, lowest points, slip) is numpy over all frames.
+
+Self-contacts are MuJoCo's ``ncon`` after ``mj_collision``. The robot's separating-plane screen
+(:mod:`crossbfm.robots.separation`) first proves geom pairs apart from the poses of all frames
+(G1 walking: 96 % of frames wholly, in about 15 µs a frame, against 50-100 µs for
+``mj_collision``). Only the frames with unproven pairs run ``mj_collision``, and only the geoms of
+those pairs collide there (:func:`colliding_geoms_only`): every pair left out is proven apart, so
+the counts are the ones ``mj_collision`` gives on the whole model.
 
 ``mj_collision`` runs with the model's ``vis.global.bvactive`` off: that viewer flag makes every
 call clear (and mark) the activity flag of every bounding-volume node of every mesh, visual ones
@@ -13,7 +19,10 @@ the whole test in the standing pose; it changes no contact.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+import copy
+import threading
+import weakref
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +52,40 @@ class ClipPoses:
         return self.body_xpos[:, body_ids] + np.einsum("tkij,kj->tki", rot, offsets_m)
 
 
+_OWN_COLLISION_MODELS: weakref.WeakKeyDictionary[RobotModel, tuple[object, threading.Lock]] = weakref.WeakKeyDictionary()
+_OWN_COLLISION_MODELS_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def own_collision_model(robot: RobotModel) -> Iterator[object]:
+    """A copy of the robot's ``MjModel`` for :func:`colliding_geoms_only` to edit, one user at a time:
+    the robot's own model stays as it is for anything else using it (made once per robot and
+    process, ~0.1 s on G1)."""
+    with _OWN_COLLISION_MODELS_LOCK:
+        if robot not in _OWN_COLLISION_MODELS:
+            _OWN_COLLISION_MODELS[robot] = (copy.copy(robot.model), threading.Lock())
+        model, lock = _OWN_COLLISION_MODELS[robot]
+    with lock:
+        yield model
+
+
+@contextlib.contextmanager
+def colliding_geoms_only(model) -> Iterator[Callable[[np.ndarray], None]]:
+    """Inside the block, ``collide_only(mask)`` leaves ``contype``/``conaffinity`` set on the geoms of
+    ``mask`` ``(ngeom,)`` alone (zero on the rest); the model's own bits are restored after."""
+    contype, conaffinity = model.geom_contype, model.geom_conaffinity
+    own_contype, own_conaffinity = contype.copy(), conaffinity.copy()
+
+    def collide_only(mask: np.ndarray) -> None:
+        np.multiply(own_contype, mask, out=contype)
+        np.multiply(own_conaffinity, mask, out=conaffinity)
+
+    try:
+        yield collide_only
+    finally:
+        contype[:], conaffinity[:] = own_contype, own_conaffinity
+
+
 @contextlib.contextmanager
 def bounding_volume_marks_off(model) -> Iterator[None]:
     """``model.vis.global.bvactive`` off inside the block (restored after): no viewer marks in ``mj_collision``."""
@@ -59,6 +102,7 @@ def clip_poses(robot: RobotModel, qpos: np.ndarray, *, self_contacts: bool = Tru
     import mujoco
 
     model = robot.model
+    screen = robot.separation if self_contacts else None
     data = mujoco.MjData(model)
     num_frames = len(qpos)
     body_xpos = np.empty((num_frames, model.nbody, 3))
@@ -69,12 +113,22 @@ def clip_poses(robot: RobotModel, qpos: np.ndarray, *, self_contacts: bool = Tru
     # views of data's buffers, taken once: each attribute read builds a new array object
     data_qpos, data_xpos, data_xmat, data_geom_xpos, data_geom_xmat = data.qpos, data.xpos, data.xmat, data.geom_xpos, data.geom_xmat
     kinematics, collision = mujoco.mj_kinematics, mujoco.mj_collision
+    collide_every_frame = self_contacts and screen is None
     with bounding_volume_marks_off(model):
         for t in range(num_frames):
             data_qpos[:] = qpos[t]
             kinematics(model, data)
             body_xpos[t], body_xmat[t], geom_xpos[t], geom_xmat[t] = data_xpos, data_xmat, data_geom_xpos, data_geom_xmat
-            if self_contacts:
+            if collide_every_frame:
                 collision(model, data)
+                contacts[t] = data.ncon
+    if screen is not None:
+        unproven = screen.unproven_geoms(geom_xpos, geom_xmat)
+        with own_collision_model(robot) as partial, bounding_volume_marks_off(partial), colliding_geoms_only(partial) as collide_only:  # fmt: skip
+            for t in np.flatnonzero(unproven.any(axis=1)):
+                data_qpos[:] = qpos[t]
+                kinematics(partial, data)
+                collide_only(unproven[t])
+                collision(partial, data)
                 contacts[t] = data.ncon
     return ClipPoses(body_xpos, body_xmat, geom_xpos, geom_xmat, contacts)

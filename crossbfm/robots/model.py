@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import difflib
 from dataclasses import dataclass
+from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -18,6 +20,9 @@ from crossbfm.robots.actuators import match_joints
 from crossbfm.robots.config import RobotConfig, load_robot
 from crossbfm.robots.geometry import CollisionGeometry
 from crossbfm.robots.slots import SLOT_INDEX, slot_axis
+
+if TYPE_CHECKING:
+    from crossbfm.robots.separation import SeparationScreen
 
 _AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
 
@@ -67,6 +72,13 @@ class RobotModel:
     @property
     def name(self) -> str:
         return self.config.name
+
+    @cached_property
+    def separation(self) -> SeparationScreen | None:
+        """Separating-plane screen of the model's self-contacts (built on first use), or ``None``."""
+        from crossbfm.robots.separation import SeparationScreen  # imports numba: only where it is used
+
+        return SeparationScreen.of_model(self.model)
 
     def body_id(self, name: str) -> int:
         import mujoco

@@ -1,0 +1,466 @@
+"""Separating planes: frames of a clip proven free of self-contact without running ``mj_collision``.
+
+A frame has no contact when every geom pair that MuJoCo's collision filters let through is
+farther apart than its margin. For two convex shapes ``A`` and ``B`` any unit axis ``u`` gives a
+lower bound on their distance, ``min_{b in B} u.b - max_{a in A} u.a``, from their support
+functions. MuJoCo collides meshes as their convex hulls, and every primitive it collides here
+(sphere, capsule, ellipsoid, cylinder, box) has a closed-form support, so the bound is on MuJoCo's
+own geometry. A pair counts as apart only when the bound exceeds its margin by :data:`TOLERANCE_M`.
+What it cannot prove is left to ``mj_collision``: :func:`crossbfm.retarget.poses.clip_poses` runs it
+on those frames alone, with only the geoms of the unproven pairs collidable. Every pair it drops
+is proven apart, so the contact counts are MuJoCo's.
+
+Per frame and pair, cheapest test first:
+
+1. **Bounding spheres** (``geom_rbound``, MuJoCo's first test too).
+2. **The pair's last separating axis**, kept in the frame of its first geom. A retargeted clip
+   moves little between frames, so that axis usually separates the pair again. It is tried on
+   the geoms' bounding boxes (``geom_aabb``) first, then on the shapes.
+3. **GJK steps** (the distance algorithm of Gilbert, Johnson and Keerthi) towards the origin on the
+   pair's Minkowski difference, each costing two support calls, look for a new axis: the
+   direction to the nearest point found. The search gives up after :data:`GJK_STEPS`, or
+   :data:`RETRY_STEPS` for a pair that failed last time (in contact, most likely).
+
+Mesh supports hill-climb on MuJoCo's hull graph, starting at the vertex that supported the pair
+last time. On a convex hull a climb ends only at the maximum.
+
+Pairs are those MuJoCo's broadphase and body filters can pass: bitmasks, the same weld body, the
+parent weld body, excluded body pairs. Models with explicit ``<pair>`` elements, flexes or the
+contact override get no screen.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+TOLERANCE_M = 1e-5
+"""How far beyond its margin a pair must be proven apart [m]: ten times MuJoCo's default
+``ccd_tolerance``, so no contact MuJoCo's convex solver reports within its tolerance is screened out."""
+
+GJK_STEPS = 32
+"""Most GJK steps spent looking for a new separating axis of one pair in one frame."""
+
+_GJK_PROGRESS = 1e-9
+"""GJK stops when a step brings the distance bound within this fraction of the search point's norm."""
+
+RETRY_STEPS = 6
+"""GJK steps for a pair that could not be separated the last time it was tried: most likely
+in contact, so its frames go to ``mj_collision`` without a long search. Every
+:data:`_FULL_SEARCH_EVERY`-th failure in a row it gets the full search again, so a pair that has
+come apart soon finds an axis."""
+
+_FULL_SEARCH_EVERY = 8
+
+# support kinds (closed-form primitives, hull-graph meshes, vertex-list meshes, anything else)
+_UNSUPPORTED, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _HULL, _VERTICES = range(8)
+
+
+@dataclass(frozen=True, eq=False)
+class SeparationScreen:
+    """The geom pairs of one model that MuJoCo may collide, and their geometry for support functions.
+
+    Attributes:
+        pairs: ``(P, 2)`` geom ids.
+        threshold_m: ``(P,)`` pair margin (MuJoCo's: the larger geom margin) plus :data:`TOLERANCE_M`.
+        sphere_bound_m: ``(P,)`` sum of the bounding-sphere radii plus ``threshold_m``.
+        kind: ``(ngeom,)`` support kind; ``size`` ``(ngeom, 3)`` MuJoCo geom sizes [m].
+        box_centre, box_half: ``(ngeom, 3)`` each geom's bounding box in its own frame (``geom_aabb``) [m].
+        vert_start, vert_count: ``(ngeom,)`` a mesh geom's hull vertices in ``verts`` ``(V, 3)``
+            (geom frame [m]); ``neighbour_start`` ``(V + 1,)`` and ``neighbours`` list each
+            vertex's hull-graph neighbours (rows of ``verts``).
+    """
+
+    pairs: np.ndarray
+    threshold_m: np.ndarray
+    sphere_bound_m: np.ndarray
+    kind: np.ndarray
+    size: np.ndarray
+    box_centre: np.ndarray
+    box_half: np.ndarray
+    vert_start: np.ndarray
+    vert_count: np.ndarray
+    verts: np.ndarray
+    neighbour_start: np.ndarray
+    neighbours: np.ndarray
+
+    @classmethod
+    def of_model(cls, model) -> SeparationScreen | None:
+        """The screen of a compiled ``mujoco.MjModel``; ``None`` for explicit pairs, flexes or the override."""
+        import mujoco
+
+        if model.npair or model.nflex or model.opt.enableflags & mujoco.mjtEnableBit.mjENBL_OVERRIDE:
+            return None
+        pairs = collidable_pairs(model)
+        threshold = np.maximum(model.geom_margin[pairs[:, 0]], model.geom_margin[pairs[:, 1]]) + TOLERANCE_M
+        primitive = {
+            mujoco.mjtGeom.mjGEOM_SPHERE: _SPHERE,
+            mujoco.mjtGeom.mjGEOM_CAPSULE: _CAPSULE,
+            mujoco.mjtGeom.mjGEOM_ELLIPSOID: _ELLIPSOID,
+            mujoco.mjtGeom.mjGEOM_CYLINDER: _CYLINDER,
+            mujoco.mjtGeom.mjGEOM_BOX: _BOX,
+        }
+        kind = np.full(model.ngeom, _UNSUPPORTED, np.int64)
+        vert_start = np.zeros(model.ngeom, np.int64)
+        vert_count = np.zeros(model.ngeom, np.int64)
+        verts, degrees, neighbours = [np.zeros((0, 3))], [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+        num_verts = 0
+        for geom in np.unique(pairs):
+            geom_type = mujoco.mjtGeom(model.geom_type[geom])
+            if geom_type in primitive:
+                kind[geom] = primitive[geom_type]
+            elif geom_type == mujoco.mjtGeom.mjGEOM_MESH:
+                hull, degree, local = _mesh_hull(model, model.geom_dataid[geom])
+                kind[geom] = _HULL if degree.any() else _VERTICES
+                vert_start[geom], vert_count[geom] = num_verts, len(hull)
+                verts.append(hull)
+                degrees.append(degree)
+                neighbours.append(local + num_verts)
+                num_verts += len(hull)
+        return cls(
+            pairs=pairs,
+            threshold_m=threshold,
+            sphere_bound_m=model.geom_rbound[pairs[:, 0]] + model.geom_rbound[pairs[:, 1]] + threshold,
+            kind=kind,
+            size=np.array(model.geom_size, np.float64),
+            box_centre=np.array(model.geom_aabb[:, :3], np.float64),
+            box_half=np.array(model.geom_aabb[:, 3:], np.float64),
+            vert_start=vert_start,
+            vert_count=vert_count,
+            verts=np.ascontiguousarray(np.concatenate(verts)),
+            neighbour_start=np.concatenate([[0], np.cumsum(np.concatenate(degrees))]).astype(np.int64),
+            neighbours=np.concatenate(neighbours).astype(np.int64),
+        )
+
+    def unproven_geoms(self, geom_xpos: np.ndarray, geom_xmat: np.ndarray) -> np.ndarray:
+        """``(T, ngeom)`` bool: per frame, the geoms of the pairs the screen could not prove apart
+        (a frame with none has no contact), from MuJoCo's world geom poses of every frame in order,
+        ``geom_xpos`` ``(T, ngeom, 3)`` and ``geom_xmat`` ``(T, ngeom, 9)``. Every collidable geom
+        while a contact-filter callback is installed: it replaces MuJoCo's bitmask filter."""
+        import mujoco
+
+        num_frames = len(geom_xpos)
+        if mujoco.get_mjcb_contactfilter() is not None:
+            unproven = np.zeros((num_frames, len(self.kind)), np.bool_)
+            unproven[:, np.unique(self.pairs)] = True
+            return unproven
+        axis_local = np.zeros((len(self.pairs), 3))
+        warm = self.vert_start[self.pairs].copy()
+        return _unproven_geoms(
+            np.ascontiguousarray(geom_xpos, np.float64),
+            np.ascontiguousarray(geom_xmat, np.float64).reshape(num_frames, -1, 3, 3),
+            self.pairs, self.threshold_m, self.sphere_bound_m, self.kind, self.size, self.box_centre, self.box_half,
+            self.vert_start, self.vert_count, self.verts, self.neighbour_start, self.neighbours, axis_local, warm,
+            np.zeros(len(self.pairs), np.int64), GJK_STEPS, RETRY_STEPS,
+        )  # fmt: skip
+
+
+def collidable_pairs(model) -> np.ndarray:
+    """``(P, 2)`` geom pairs (ascending ids) that MuJoCo's filters let through to the bounding-sphere
+    test: collidable geoms on different weld bodies, compatible ``contype``/``conaffinity`` bits,
+    neither weld body the other's weld parent (unless ``filterparent`` is disabled; the world is
+    nobody's parent here), and their body pair not excluded."""
+    import mujoco
+
+    geoms = np.flatnonzero((model.geom_contype | model.geom_conaffinity) != 0)
+    first, second = np.triu_indices(len(geoms), k=1)
+    geom1, geom2 = geoms[first], geoms[second]
+    body1, body2 = model.geom_bodyid[geom1], model.geom_bodyid[geom2]
+    weld = model.body_weldid
+    weld_parent = weld[model.body_parentid[weld]]
+    weld1, weld2 = weld[body1], weld[body2]
+    keep = weld1 != weld2
+    keep &= ((model.geom_contype[geom1] & model.geom_conaffinity[geom2]) | (model.geom_contype[geom2] & model.geom_conaffinity[geom1])) != 0  # fmt: skip
+    if not model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_FILTERPARENT:
+        parent = (weld1 == weld_parent[weld2]) | (weld2 == weld_parent[weld1])
+        keep &= ~(parent & (weld1 != 0) & (weld2 != 0))
+    signature = (np.minimum(body1, body2).astype(np.int64) << 16) + np.maximum(body1, body2)
+    keep &= ~np.isin(signature, np.asarray(model.exclude_signature[: model.nexclude], np.int64))
+    return np.stack([geom1[keep], geom2[keep]], axis=1).astype(np.int64)
+
+
+def _mesh_hull(model, mesh: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A mesh's hull vertices ``(H, 3)`` (geom frame [m]), each one's number of hull-graph
+    neighbours ``(H,)`` and the neighbours in order (hull-vertex indices), from MuJoCo's
+    ``mesh_graph``; all its vertices and no neighbours where MuJoCo keeps no graph."""
+    start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+    vert = np.asarray(model.mesh_vert[start : start + count], np.float64)
+    graph_adr = model.mesh_graphadr[mesh]
+    if graph_adr < 0:
+        return vert, np.zeros(count, np.int64), np.zeros(0, np.int64)
+    # layout: numvert, numface, vert_edgeadr[numvert], vert_globalid[numvert],
+    # edge_localid[numvert + 3 numface] (each vertex's neighbours, then -1), face_globalid[3 numface]
+    num_vert, num_face = int(model.mesh_graph[graph_adr]), int(model.mesh_graph[graph_adr + 1])
+    graph = np.asarray(model.mesh_graph[graph_adr + 2 : graph_adr + 2 + 3 * num_vert + 3 * num_face], np.int64)
+    edge_adr, global_id, edges = graph[:num_vert], graph[num_vert : 2 * num_vert], graph[2 * num_vert :]
+    ends = np.flatnonzero(edges < 0)
+    if len(ends) != num_vert or not np.array_equal(edge_adr, np.concatenate([[0], ends[:-1] + 1])):
+        raise RuntimeError(f"mesh {mesh}: MuJoCo's hull graph is not laid out as this module reads it")
+    return vert[global_id], ends - edge_adr, edges[edges >= 0]
+
+
+@numba.njit(cache=True, inline="always")
+def _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, wx, wy, wz, warm):
+    """Support point (geom frame) of ``geom`` in direction ``w`` (geom frame, unit) and the vertex it
+    ends on (meshes; ``warm`` otherwise). Hull meshes hill-climb from vertex ``warm``."""
+    k = kind[geom]
+    r = size[geom, 0]
+    if k == _SPHERE:
+        return r * wx, r * wy, r * wz, warm
+    if k == _CAPSULE:
+        z = size[geom, 1] if wz >= 0 else -size[geom, 1]
+        return r * wx, r * wy, z + r * wz, warm
+    if k == _ELLIPSOID:
+        sx, sy, sz = size[geom, 0] * wx, size[geom, 1] * wy, size[geom, 2] * wz
+        norm = np.sqrt(sx * sx + sy * sy + sz * sz)
+        return size[geom, 0] * sx / norm, size[geom, 1] * sy / norm, size[geom, 2] * sz / norm, warm
+    if k == _CYLINDER:
+        z = size[geom, 1] if wz >= 0 else -size[geom, 1]
+        radial = np.sqrt(wx * wx + wy * wy)
+        if radial == 0.0:
+            return 0.0, 0.0, z, warm
+        return r * wx / radial, r * wy / radial, z, warm
+    if k == _BOX:
+        x = size[geom, 0] if wx >= 0 else -size[geom, 0]
+        y = size[geom, 1] if wy >= 0 else -size[geom, 1]
+        z = size[geom, 2] if wz >= 0 else -size[geom, 2]
+        return x, y, z, warm
+    best = warm
+    best_value = verts[best, 0] * wx + verts[best, 1] * wy + verts[best, 2] * wz
+    if k == _VERTICES:
+        for v in range(vert_start[geom], vert_start[geom] + vert_count[geom]):
+            value = verts[v, 0] * wx + verts[v, 1] * wy + verts[v, 2] * wz
+            if value > best_value:
+                best, best_value = v, value
+        return verts[best, 0], verts[best, 1], verts[best, 2], best
+    climbing = True
+    while climbing:
+        climbing = False
+        for e in range(neighbour_start[best], neighbour_start[best + 1]):
+            v = neighbours[e]
+            value = verts[v, 0] * wx + verts[v, 1] * wy + verts[v, 2] * wz
+            if value > best_value:
+                best, best_value, climbing = v, value, True
+    return verts[best, 0], verts[best, 1], verts[best, 2], best
+
+
+@numba.njit(cache=True, inline="always")
+def _world_support(
+    geom_xpos, geom_xmat, t, geom, ux, uy, uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm
+):
+    """World support point of ``geom`` in frame ``t`` in world direction ``u``, and the vertex it ends on."""
+    rot = geom_xmat
+    wx = rot[t, geom, 0, 0] * ux + rot[t, geom, 1, 0] * uy + rot[t, geom, 2, 0] * uz
+    wy = rot[t, geom, 0, 1] * ux + rot[t, geom, 1, 1] * uy + rot[t, geom, 2, 1] * uz
+    wz = rot[t, geom, 0, 2] * ux + rot[t, geom, 1, 2] * uy + rot[t, geom, 2, 2] * uz
+    x, y, z, vertex = _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, wx, wy, wz, warm)
+    return (
+        geom_xpos[t, geom, 0] + rot[t, geom, 0, 0] * x + rot[t, geom, 0, 1] * y + rot[t, geom, 0, 2] * z,
+        geom_xpos[t, geom, 1] + rot[t, geom, 1, 0] * x + rot[t, geom, 1, 1] * y + rot[t, geom, 1, 2] * z,
+        geom_xpos[t, geom, 2] + rot[t, geom, 2, 0] * x + rot[t, geom, 2, 1] * y + rot[t, geom, 2, 2] * z,
+        vertex,
+    )
+
+
+@numba.njit(cache=True, inline="always")
+def _rotate(geom_xmat, t, geom, x, y, z):
+    """``xmat @ (x, y, z)``: a geom-frame vector in world coordinates."""
+    rot = geom_xmat
+    return (
+        rot[t, geom, 0, 0] * x + rot[t, geom, 0, 1] * y + rot[t, geom, 0, 2] * z,
+        rot[t, geom, 1, 0] * x + rot[t, geom, 1, 1] * y + rot[t, geom, 1, 2] * z,
+        rot[t, geom, 2, 0] * x + rot[t, geom, 2, 1] * y + rot[t, geom, 2, 2] * z,
+    )
+
+
+@numba.njit(cache=True, inline="always")
+def _rotate_back(geom_xmat, t, geom, x, y, z):
+    """``xmat.T @ (x, y, z)``: a world vector in the geom's frame."""
+    rot = geom_xmat
+    return (
+        rot[t, geom, 0, 0] * x + rot[t, geom, 1, 0] * y + rot[t, geom, 2, 0] * z,
+        rot[t, geom, 0, 1] * x + rot[t, geom, 1, 1] * y + rot[t, geom, 2, 1] * z,
+        rot[t, geom, 0, 2] * x + rot[t, geom, 1, 2] * y + rot[t, geom, 2, 2] * z,
+    )
+
+
+@numba.njit(cache=True)
+def _unproven_geoms(
+    geom_xpos, geom_xmat, pairs, threshold, sphere_bound, kind, size, box_centre, box_half, vert_start, vert_count,
+    verts, neighbour_start, neighbours, axis_local, warm, failures, max_steps, retry_steps,
+):
+    """The screen over frames in order (see the module notes): ``(T, ngeom)`` bool, the geoms of the
+    pairs it could not prove apart. The per-pair state arrays (``axis_local``, ``warm``,
+    ``failures``) carry from frame to frame."""
+    num_frames = geom_xpos.shape[0]
+    unproven = np.zeros((num_frames, geom_xpos.shape[1]), np.bool_)
+    simplex = np.empty((4, 3))
+    for t in range(num_frames):
+        for p in range(pairs.shape[0]):
+            a, b = pairs[p, 0], pairs[p, 1]
+            dx = geom_xpos[t, b, 0] - geom_xpos[t, a, 0]
+            dy = geom_xpos[t, b, 1] - geom_xpos[t, a, 1]
+            dz = geom_xpos[t, b, 2] - geom_xpos[t, a, 2]
+            if dx * dx + dy * dy + dz * dz > sphere_bound[p] * sphere_bound[p]:
+                failures[p] = 0
+                continue
+            if kind[a] == _UNSUPPORTED or kind[b] == _UNSUPPORTED:
+                unproven[t, a] = unproven[t, b] = True
+                continue
+            if axis_local[p, 0] == 0.0 and axis_local[p, 1] == 0.0 and axis_local[p, 2] == 0.0:
+                ux, uy, uz = dx, dy, dz
+            else:
+                ux, uy, uz = _rotate(geom_xmat, t, a, axis_local[p, 0], axis_local[p, 1], axis_local[p, 2])
+            separated = False
+            num_simplex = 0
+            for step in range(1 + (retry_steps if failures[p] % _FULL_SEARCH_EVERY else max_steps)):
+                norm = np.sqrt(ux * ux + uy * uy + uz * uz)
+                if norm <= threshold[p]:
+                    break  # the pair is within its threshold, or the search point reached it
+                ux, uy, uz = ux / norm, uy / norm, uz / norm
+                if step == 0 and _box_gap(geom_xpos, geom_xmat, t, a, b, ux, uy, uz, box_centre, box_half) > threshold[p]:
+                    separated = True  # the geoms' bounding boxes already lie apart along the axis
+                    break
+                ax, ay, az, warm[p, 0] = _world_support(
+                    geom_xpos, geom_xmat, t, a, ux, uy, uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm[p, 0]
+                )
+                bx, by, bz, warm[p, 1] = _world_support(
+                    geom_xpos, geom_xmat, t, b, -ux, -uy, -uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm[p, 1]
+                )
+                sx, sy, sz = bx - ax, by - ay, bz - az
+                gap = ux * sx + uy * sy + uz * sz
+                if gap > threshold[p]:
+                    separated = True
+                    break
+                if step > 0 and norm - gap <= _GJK_PROGRESS * norm:
+                    break  # converged: the pair is this close
+                # GJK: the point of the Minkowski difference B - A nearest the origin, on the simplex
+                simplex[num_simplex, 0], simplex[num_simplex, 1], simplex[num_simplex, 2] = sx, sy, sz
+                ux, uy, uz, num_simplex = _nearest_on_simplex(simplex, num_simplex + 1)
+            failures[p] = 0 if separated else failures[p] + 1
+            if not separated:
+                unproven[t, a] = unproven[t, b] = True
+                continue
+            axis_local[p, 0], axis_local[p, 1], axis_local[p, 2] = _rotate_back(geom_xmat, t, a, ux, uy, uz)
+    return unproven
+
+
+@numba.njit(cache=True)
+def _nearest_on_simplex(simplex, count):
+    """Point of the simplex ``simplex[:count]`` (1-4 points) nearest the origin, and the number of
+    points of the smallest face holding it, which are moved to the front of ``simplex``. The origin
+    itself (count 4) where a tetrahedron holds it: the shapes overlap."""
+    if count == 1:
+        return simplex[0, 0], simplex[0, 1], simplex[0, 2], 1
+    if count == 2:
+        x, y, z, i, j, k, kept = _segment_nearest(simplex, 0, 1)
+    elif count == 3:
+        x, y, z, i, j, k, kept = _triangle_nearest(simplex, 0, 1, 2)
+    else:
+        x = y = z = 0.0
+        i = j = k = kept = 0
+        best = np.inf
+        for face in range(4):
+            f0, f1, f2, opposite = _TETRAHEDRON_FACES[face]
+            e1x, e1y, e1z = simplex[f1, 0] - simplex[f0, 0], simplex[f1, 1] - simplex[f0, 1], simplex[f1, 2] - simplex[f0, 2]
+            e2x, e2y, e2z = simplex[f2, 0] - simplex[f0, 0], simplex[f2, 1] - simplex[f0, 1], simplex[f2, 2] - simplex[f0, 2]
+            nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+            origin_side = -(nx * simplex[f0, 0] + ny * simplex[f0, 1] + nz * simplex[f0, 2])
+            opposite_side = (
+                nx * (simplex[opposite, 0] - simplex[f0, 0])
+                + ny * (simplex[opposite, 1] - simplex[f0, 1])
+                + nz * (simplex[opposite, 2] - simplex[f0, 2])
+            )
+            if origin_side * opposite_side >= 0.0:
+                continue  # the origin is on the tetrahedron's side of this face
+            fx, fy, fz, fi, fj, fk, face_kept = _triangle_nearest(simplex, f0, f1, f2)
+            if fx * fx + fy * fy + fz * fz < best:
+                best = fx * fx + fy * fy + fz * fz
+                x, y, z, i, j, k, kept = fx, fy, fz, fi, fj, fk, face_kept
+        if kept == 0:
+            return 0.0, 0.0, 0.0, 4
+    # move the kept points to the front (read all first: the rows may overlap)
+    p0x, p0y, p0z = simplex[i, 0], simplex[i, 1], simplex[i, 2]
+    p1x, p1y, p1z = simplex[j, 0], simplex[j, 1], simplex[j, 2]
+    p2x, p2y, p2z = simplex[k, 0], simplex[k, 1], simplex[k, 2]
+    simplex[0, 0], simplex[0, 1], simplex[0, 2] = p0x, p0y, p0z
+    simplex[1, 0], simplex[1, 1], simplex[1, 2] = p1x, p1y, p1z
+    simplex[2, 0], simplex[2, 1], simplex[2, 2] = p2x, p2y, p2z
+    return x, y, z, kept
+
+
+_TETRAHEDRON_FACES = ((0, 1, 2, 3), (0, 1, 3, 2), (0, 2, 3, 1), (1, 2, 3, 0))
+"""Each face of a tetrahedron's points 0-3, and the point opposite it."""
+
+
+@numba.njit(cache=True, inline="always")
+def _segment_nearest(simplex, i, j):
+    """Point of segment ``simplex[i]``-``simplex[j]`` nearest the origin, the points of the face
+    holding it (padded with the last) and their number."""
+    ex, ey, ez = simplex[j, 0] - simplex[i, 0], simplex[j, 1] - simplex[i, 1], simplex[j, 2] - simplex[i, 2]
+    length_sq = ex * ex + ey * ey + ez * ez
+    along = -(simplex[i, 0] * ex + simplex[i, 1] * ey + simplex[i, 2] * ez)
+    if along <= 0.0 or length_sq == 0.0:
+        return simplex[i, 0], simplex[i, 1], simplex[i, 2], i, i, i, 1
+    if along >= length_sq:
+        return simplex[j, 0], simplex[j, 1], simplex[j, 2], j, j, j, 1
+    f = along / length_sq
+    return simplex[i, 0] + f * ex, simplex[i, 1] + f * ey, simplex[i, 2] + f * ez, i, j, j, 2
+
+
+@numba.njit(cache=True)
+def _triangle_nearest(simplex, i, j, k):
+    """Point of triangle ``simplex[i, j, k]`` nearest the origin, the points of the face holding it
+    (a vertex, an edge or the triangle; padded with the last) and their number: the Voronoi
+    regions of the vertices, then the edges, then the inside."""
+    ax, ay, az = simplex[i, 0], simplex[i, 1], simplex[i, 2]
+    abx, aby, abz = simplex[j, 0] - ax, simplex[j, 1] - ay, simplex[j, 2] - az
+    acx, acy, acz = simplex[k, 0] - ax, simplex[k, 1] - ay, simplex[k, 2] - az
+    d1 = -(abx * ax + aby * ay + abz * az)
+    d2 = -(acx * ax + acy * ay + acz * az)
+    if d1 <= 0.0 and d2 <= 0.0:
+        return ax, ay, az, i, i, i, 1
+    bx, by, bz = simplex[j, 0], simplex[j, 1], simplex[j, 2]
+    d3 = -(abx * bx + aby * by + abz * bz)
+    d4 = -(acx * bx + acy * by + acz * bz)
+    if d3 >= 0.0 and d4 <= d3:
+        return bx, by, bz, j, j, j, 1
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        f = d1 / (d1 - d3)
+        return ax + f * abx, ay + f * aby, az + f * abz, i, j, j, 2
+    cx, cy, cz = simplex[k, 0], simplex[k, 1], simplex[k, 2]
+    d5 = -(abx * cx + aby * cy + abz * cz)
+    d6 = -(acx * cx + acy * cy + acz * cz)
+    if d6 >= 0.0 and d5 <= d6:
+        return cx, cy, cz, k, k, k, 1
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        f = d2 / (d2 - d6)
+        return ax + f * acx, ay + f * acy, az + f * acz, i, k, k, 2
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and d4 - d3 >= 0.0 and d5 - d6 >= 0.0:
+        f = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        return bx + f * (cx - bx), by + f * (cy - by), bz + f * (cz - bz), j, k, k, 2
+    total = va + vb + vc
+    if total == 0.0:  # degenerate (collinear) triangle: its first edge
+        return _segment_nearest(simplex, i, j)
+    v, w = vb / total, vc / total
+    return ax + v * abx + w * acx, ay + v * aby + w * acy, az + v * abz + w * acz, i, j, k, 3
+
+
+@numba.njit(cache=True, inline="always")
+def _box_gap(geom_xpos, geom_xmat, t, a, b, ux, uy, uz, box_centre, box_half):
+    """Lower bound on the distance of geoms ``a`` and ``b`` along world axis ``u``: the gap between their
+    bounding boxes (``geom_aabb``, each in its geom's frame) projected on ``u``."""
+    wx, wy, wz = _rotate_back(geom_xmat, t, a, ux, uy, uz)
+    top_a = ux * geom_xpos[t, a, 0] + uy * geom_xpos[t, a, 1] + uz * geom_xpos[t, a, 2]
+    top_a += wx * box_centre[a, 0] + wy * box_centre[a, 1] + wz * box_centre[a, 2]
+    top_a += abs(wx) * box_half[a, 0] + abs(wy) * box_half[a, 1] + abs(wz) * box_half[a, 2]
+    wx, wy, wz = _rotate_back(geom_xmat, t, b, ux, uy, uz)
+    bottom_b = ux * geom_xpos[t, b, 0] + uy * geom_xpos[t, b, 1] + uz * geom_xpos[t, b, 2]
+    bottom_b += wx * box_centre[b, 0] + wy * box_centre[b, 1] + wz * box_centre[b, 2]
+    bottom_b -= abs(wx) * box_half[b, 0] + abs(wy) * box_half[b, 1] + abs(wz) * box_half[b, 2]
+    return bottom_b - top_a
