@@ -54,6 +54,11 @@ come apart soon finds an axis."""
 
 _FULL_SEARCH_EVERY = 8
 
+# Rounding changes the gaps by ~1e-16 m against the 1e-5 m tolerance, so sums may be reassociated
+# and multiply-adds fused; no finite-math flags, and a 0/0 gives NaN (numpy's error model), which
+# fails every test it reaches: a NaN anywhere leaves its pair unproven.
+_FASTMATH = {"nsz", "arcp", "contract", "reassoc"}
+
 # support kinds (closed-form primitives, hull-graph meshes, vertex-list meshes, anything else)
 _UNSUPPORTED, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _HULL, _VERTICES = range(8)
 
@@ -201,7 +206,7 @@ def _mesh_hull(model, mesh: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return vert[global_id], ends - edge_adr, edges[edges >= 0]
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy")
 def _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, wx, wy, wz, warm):
     """Support point (geom frame) of ``geom`` in direction ``w`` (geom frame, unit) and the vertex it
     ends on (meshes; ``warm`` otherwise). Hull meshes hill-climb from vertex ``warm``."""
@@ -246,7 +251,7 @@ def _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, n
     return verts[best, 0], verts[best, 1], verts[best, 2], best
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy")
 def _world_support(
     geom_xpos, geom_xmat, t, geom, ux, uy, uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm
 ):
@@ -264,7 +269,7 @@ def _world_support(
     )
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy")
 def _rotate(geom_xmat, t, geom, x, y, z):
     """``xmat @ (x, y, z)``: a geom-frame vector in world coordinates."""
     rot = geom_xmat
@@ -275,7 +280,7 @@ def _rotate(geom_xmat, t, geom, x, y, z):
     )
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy")
 def _rotate_back(geom_xmat, t, geom, x, y, z):
     """``xmat.T @ (x, y, z)``: a world vector in the geom's frame."""
     rot = geom_xmat
@@ -286,7 +291,7 @@ def _rotate_back(geom_xmat, t, geom, x, y, z):
     )
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
 def _unproven_geoms(
     geom_xpos, geom_xmat, pairs, threshold, sphere_bound, kind, size, box_centre, box_half, vert_start, vert_count,
     verts, neighbour_start, neighbours, axis_local, warm, failures, max_steps, retry_steps,
@@ -347,7 +352,7 @@ def _unproven_geoms(
     return unproven
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
 def _nearest_on_simplex(simplex, count):
     """Point of the simplex ``simplex[:count]`` (1-4 points) nearest the origin, and the number of
     points of the smallest face holding it, which are moved to the front of ``simplex``. The origin
@@ -395,7 +400,7 @@ _TETRAHEDRON_FACES = ((0, 1, 2, 3), (0, 1, 3, 2), (0, 2, 3, 1), (1, 2, 3, 0))
 """Each face of a tetrahedron's points 0-3, and the point opposite it."""
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy")
 def _segment_nearest(simplex, i, j):
     """Point of segment ``simplex[i]``-``simplex[j]`` nearest the origin, the points of the face
     holding it (padded with the last) and their number."""
@@ -410,7 +415,7 @@ def _segment_nearest(simplex, i, j):
     return simplex[i, 0] + f * ex, simplex[i, 1] + f * ey, simplex[i, 2] + f * ez, i, j, j, 2
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
 def _triangle_nearest(simplex, i, j, k):
     """Point of triangle ``simplex[i, j, k]`` nearest the origin, the points of the face holding it
     (a vertex, an edge or the triangle; padded with the last) and their number: the Voronoi
@@ -451,7 +456,7 @@ def _triangle_nearest(simplex, i, j, k):
     return ax + v * abx + w * acx, ay + v * aby + w * acy, az + v * abz + w * acz, i, j, k, 3
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy")
 def _box_gap(geom_xpos, geom_xmat, t, a, b, ux, uy, uz, box_centre, box_half):
     """Lower bound on the distance of geoms ``a`` and ``b`` along world axis ``u``: the gap between their
     bounding boxes (``geom_aabb``, each in its geom's frame) projected on ``u``."""
