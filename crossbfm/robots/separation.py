@@ -5,7 +5,7 @@ farther apart than its margin. For two convex shapes ``A`` and ``B`` any unit ax
 lower bound on their distance, ``min_{b in B} u.b - max_{a in A} u.a``, from their support
 functions. MuJoCo collides meshes as their convex hulls, and every primitive it collides here
 (sphere, capsule, ellipsoid, cylinder, box) has a closed-form support, so the bound is on MuJoCo's
-own geometry. A pair counts as apart only when the bound exceeds its margin by :data:`TOLERANCE_M`.
+own geometry; pairs with any other geom (plane, height field, SDF) stay unproven. A pair counts as apart only when the bound exceeds its margin by :data:`TOLERANCE_M`.
 What it cannot prove is left to ``mj_collision``: :func:`crossbfm.retarget.poses.clip_poses` runs it
 on those frames alone, with only the geoms of the unproven pairs collidable. Every pair it drops
 is proven apart, so the contact counts are MuJoCo's.
@@ -26,7 +26,8 @@ last time. On a convex hull a climb ends only at the maximum.
 
 Pairs are those MuJoCo's broadphase and body filters can pass: bitmasks, the same weld body, the
 parent weld body, excluded body pairs. Models with explicit ``<pair>`` elements, flexes or the
-contact override get no screen.
+contact override get no screen, and while a contact-filter callback is installed (it replaces the
+bitmasks) nothing is proven.
 """
 
 from __future__ import annotations
@@ -37,8 +38,9 @@ import numba
 import numpy as np
 
 TOLERANCE_M = 1e-5
-"""How far beyond its margin a pair must be proven apart [m]: ten times MuJoCo's default
-``ccd_tolerance``, so no contact MuJoCo's convex solver reports within its tolerance is screened out."""
+"""How far beyond its margin a pair must be proven apart [m], at least: ten times MuJoCo's default
+``ccd_tolerance`` (ten times the model's, where that is larger), so no contact MuJoCo's convex solver
+reports within its tolerance is screened out."""
 
 GJK_STEPS = 32
 """Most GJK steps spent looking for a new separating axis of one pair in one frame."""
@@ -69,7 +71,8 @@ class SeparationScreen:
 
     Attributes:
         pairs: ``(P, 2)`` geom ids.
-        threshold_m: ``(P,)`` pair margin (MuJoCo's: the larger geom margin) plus :data:`TOLERANCE_M`.
+        threshold_m: ``(P,)`` pair margin (MuJoCo's: the larger geom margin) plus the tolerance
+            (:data:`TOLERANCE_M`).
         sphere_bound_m: ``(P,)`` sum of the bounding-sphere radii plus ``threshold_m``.
         kind: ``(ngeom,)`` support kind; ``size`` ``(ngeom, 3)`` MuJoCo geom sizes [m].
         box_centre, box_half: ``(ngeom, 3)`` each geom's bounding box in its own frame (``geom_aabb``) [m].
@@ -99,7 +102,8 @@ class SeparationScreen:
         if model.npair or model.nflex or model.opt.enableflags & mujoco.mjtEnableBit.mjENBL_OVERRIDE:
             return None
         pairs = collidable_pairs(model)
-        threshold = np.maximum(model.geom_margin[pairs[:, 0]], model.geom_margin[pairs[:, 1]]) + TOLERANCE_M
+        tolerance = max(TOLERANCE_M, 10 * model.opt.ccd_tolerance)
+        threshold = np.maximum(model.geom_margin[pairs[:, 0]], model.geom_margin[pairs[:, 1]]) + tolerance
         primitive = {
             mujoco.mjtGeom.mjGEOM_SPHERE: _SPHERE,
             mujoco.mjtGeom.mjGEOM_CAPSULE: _CAPSULE,
