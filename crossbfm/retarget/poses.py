@@ -5,7 +5,7 @@ metrics read afterwards (key bodies, lowest points, slip) is numpy over all fram
 
 Self-contacts are MuJoCo's ``ncon`` after ``mj_collision``. The robot's separating-plane screen
 (:mod:`crossbfm.robots.separation`) first proves geom pairs apart from the poses of all frames
-(G1 walking: 96 % of frames wholly, in about 15 µs a frame, against 50-100 µs for
+(G1 walking: 97 % of frames wholly, in about 13-25 µs a frame, against 50-100 µs for
 ``mj_collision``). Only the frames with unproven pairs run ``mj_collision``, and only the geoms of
 those pairs collide there (:func:`colliding_geoms_only`): every pair left out is proven apart, so
 the counts are the ones ``mj_collision`` gives on the whole model.
