@@ -5,10 +5,11 @@ farther apart than its margin. For two convex shapes ``A`` and ``B`` any unit ax
 lower bound on their distance, ``min_{b in B} u.b - max_{a in A} u.a``, from their support
 functions. MuJoCo collides meshes as their convex hulls, and every primitive it collides here
 (sphere, capsule, ellipsoid, cylinder, box) has a closed-form support, so the bound is on MuJoCo's
-own geometry; pairs with any other geom (plane, height field, SDF) stay unproven. A pair counts as apart only when the bound exceeds its margin by :data:`TOLERANCE_M`.
-What it cannot prove is left to ``mj_collision``: :func:`crossbfm.retarget.poses.clip_poses` runs it
-on those frames alone, with only the geoms of the unproven pairs collidable. Every pair it drops
-is proven apart, so the contact counts are MuJoCo's.
+own geometry; pairs with any other geom (plane, height field, SDF) stay unproven. A pair counts as
+apart only when the bound exceeds its margin by :data:`TOLERANCE_M`. What the screen cannot prove
+is left to ``mj_collision``: :func:`crossbfm.retarget.poses.clip_poses` runs it on those frames
+alone, with only the geoms of the unproven pairs collidable. Every pair it drops is proven apart,
+so the contact counts are MuJoCo's.
 
 Per frame and pair, cheapest test first:
 
@@ -260,17 +261,10 @@ def _world_support(
     geom_xpos, geom_xmat, t, geom, ux, uy, uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm
 ):
     """World support point of ``geom`` in frame ``t`` in world direction ``u``, and the vertex it ends on."""
-    rot = geom_xmat
-    wx = rot[t, geom, 0, 0] * ux + rot[t, geom, 1, 0] * uy + rot[t, geom, 2, 0] * uz
-    wy = rot[t, geom, 0, 1] * ux + rot[t, geom, 1, 1] * uy + rot[t, geom, 2, 1] * uz
-    wz = rot[t, geom, 0, 2] * ux + rot[t, geom, 1, 2] * uy + rot[t, geom, 2, 2] * uz
+    wx, wy, wz = _rotate_back(geom_xmat, t, geom, ux, uy, uz)
     x, y, z, vertex = _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, wx, wy, wz, warm)
-    return (
-        geom_xpos[t, geom, 0] + rot[t, geom, 0, 0] * x + rot[t, geom, 0, 1] * y + rot[t, geom, 0, 2] * z,
-        geom_xpos[t, geom, 1] + rot[t, geom, 1, 0] * x + rot[t, geom, 1, 1] * y + rot[t, geom, 1, 2] * z,
-        geom_xpos[t, geom, 2] + rot[t, geom, 2, 0] * x + rot[t, geom, 2, 1] * y + rot[t, geom, 2, 2] * z,
-        vertex,
-    )
+    x, y, z = _rotate(geom_xmat, t, geom, x, y, z)
+    return geom_xpos[t, geom, 0] + x, geom_xpos[t, geom, 1] + y, geom_xpos[t, geom, 2] + z, vertex
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy")
