@@ -7,6 +7,8 @@ talks to an ``xyzw`` library converts with :func:`xyzw_to_wxyz` / :func:`wxyz_to
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
@@ -142,6 +144,20 @@ def quat_to_angular_velocity(q: np.ndarray, dt_s: float) -> np.ndarray:
     omega = 2.0 * quat_mul(dq, quat_conj(q))
     return omega[..., 1:]
 
+
+
+def quat_difference_rotvec(quat_a: np.ndarray, quat_b: np.ndarray) -> np.ndarray:
+    """Rotation vectors [rad] ``r`` with ``quat_b * quat(r) = quat_a``, for unit quaternions: MuJoCo's ``mju_subQuat`` with its operations in its order, so the same bits
+    (angle in ``[-pi, pi]``; axis x where the rotation is null)."""
+    w, x, y, z = np.moveaxis(quat_mul(quat_conj(quat_b), quat_a), -1, 0)
+    sin_half = np.sqrt(x * x + y * y + z * z)
+    null = sin_half < 1e-15  # MuJoCo's mjMINVAL
+    inverse = 1 / np.where(null, 1.0, sin_half)
+    axis = np.stack([np.where(null, 1.0, x * inverse), np.where(null, 0.0, y * inverse), np.where(null, 0.0, z * inverse)], axis=-1)
+    # the C library's atan2, which MuJoCo calls (numpy's vectorised loop may differ in the last bit)
+    angle = 2 * np.array([math.atan2(s, c) for s, c in zip(sin_half.ravel().tolist(), w.ravel().tolist(), strict=True)]).reshape(w.shape)
+    angle = np.where(angle > math.pi, angle - 2 * math.pi, angle)
+    return axis * angle[..., None]
 
 def xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
     return np.concatenate([q[..., 3:], q[..., :3]], axis=-1)

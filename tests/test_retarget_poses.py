@@ -1,5 +1,6 @@
-"""The retargeter's post-IK pass (crossbfm.retarget.poses) against the frame-by-frame computation it
-replaced: same poses, same self-contacts, same metrics, on a real clip where the robot touches itself."""
+"""The retargeter's post-IK pass (crossbfm.retarget.poses, and the motion's finite-difference
+velocities) against the frame-by-frame computation it replaced: same poses, same self-contacts,
+same metrics, same velocity bits, on a real clip where the robot touches itself."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import pytest
 
 from crossbfm.datasets.bvh import load_bvh
 from crossbfm.retarget.poses import bounding_volume_marks_off, clip_poses
-from crossbfm.retarget.retargeter import retarget_clip
+from crossbfm.retarget.retargeter import finite_difference_qvel, retarget_clip
 from crossbfm.retarget.slip import robot_foot_slip_m_s
 from crossbfm.robots import compile_robot
 
@@ -87,3 +88,44 @@ def test_viewer_marks_are_restored_and_change_no_contact(getting_up):
     assert model.vis.global_.bvactive == marks
     off, on = np.array(counts).T
     np.testing.assert_array_equal(off, on)
+
+
+def per_frame_qvel(model, qpos: np.ndarray, dt_s: float) -> np.ndarray:
+    """Central differences frame by frame with ``mj_differentiatePos`` (one-sided at the ends)."""
+    qvel = np.zeros((len(qpos), model.nv))
+    for t in range(len(qpos)):
+        before, after = max(t - 1, 0), min(t + 1, len(qpos) - 1)
+        mujoco.mj_differentiatePos(model, qvel[t], (after - before) * dt_s, qpos[before], qpos[after])
+    return qvel
+
+
+def test_motion_velocities_are_mujocos_bits(getting_up):
+    robot, human, result = getting_up
+    qpos = result.motion.qpos
+    np.testing.assert_array_equal(result.motion.qvel, per_frame_qvel(robot.model, qpos, human.dt_s))
+    assert np.abs(result.motion.qvel[:, 3:6]).max() > 0.5, "the trunk must turn for the quaternion part to be tested"
+
+
+JOINTS_XML = """<mujoco><worldbody>
+  <body><freejoint/><geom size="0.1"/>
+    <body><joint type="ball"/><geom size="0.1"/>
+      <body><joint type="hinge"/><joint type="slide"/><geom size="0.1"/></body></body></body>
+</worldbody></mujoco>"""
+
+
+def test_velocities_of_every_joint_kind_are_mujocos_bits():
+    """Free, ball, hinge and slide joints on random configurations, with frames repeated (a null
+    rotation: MuJoCo's x axis) and quaternions flipped (the same rotation, angle 2 pi folded to 0)."""
+    model = mujoco.MjModel.from_xml_string(JOINTS_XML)
+    rng = np.random.default_rng(3)
+    qpos = rng.normal(size=(400, model.nq))
+    for start in (3, 7):  # the free and the ball joint's quaternions
+        quat = qpos[:, start : start + 4]
+        quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+        quat[1::5] = quat[0::5][: len(quat[1::5])]  # repeated orientation
+        quat[2::5] = -quat[1::5][: len(quat[2::5])]  # the same orientation, flipped sign
+        quat[3::5] = quat[2::5][: len(quat[3::5])] + 1e-9  # within a nanoradian
+        quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    for dt_s in (1 / 30, 0.01):
+        np.testing.assert_array_equal(finite_difference_qvel(model, qpos, dt_s), per_frame_qvel(model, qpos, dt_s))
+    assert finite_difference_qvel(model, qpos[:1], 0.01).shape == (1, model.nv)

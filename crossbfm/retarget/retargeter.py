@@ -20,6 +20,7 @@ from crossbfm.retarget.requirements import check_retargetable
 from crossbfm.retarget.slip import human_toe_slip_m_s, robot_foot_slip_m_s
 from crossbfm.retarget.targets import KEY_BODY_HUMAN, TargetSettings, build_ik_targets
 from crossbfm.robots.model import RobotModel
+from crossbfm.rotations import quat_difference_rotvec
 
 BACKENDS = ("mink", "placo")
 
@@ -193,14 +194,31 @@ def retarget_clip(
 
 
 def finite_difference_qvel(model, qpos: np.ndarray, dt_s: float) -> np.ndarray:
-    """``(T, nv)`` central differences on the configuration manifold (one-sided at the ends)."""
+    """``(T, nv)`` central differences on the configuration manifold (one-sided at the ends).
+
+    Bit for bit ``mj_differentiatePos`` of each frame's neighbours, vectorised over frames:
+    hinge and slide joints ``(q2 - q1) / dt``, free joints the same on their position, and on free
+    and ball joints' quaternions the rotation ``q1^-1 q2`` as axis times angle, over ``dt``.
+    """
     import mujoco
 
     num_frames = len(qpos)
     qvel = np.zeros((num_frames, model.nv))
     if num_frames < 2:
         return qvel
-    for t in range(num_frames):
-        lo, hi = max(t - 1, 0), min(t + 1, num_frames - 1)
-        mujoco.mj_differentiatePos(model, qvel[t], (hi - lo) * dt_s, qpos[lo], qpos[hi])
+    frames = np.arange(num_frames)
+    before, after = np.maximum(frames - 1, 0), np.minimum(frames + 1, num_frames - 1)
+    dt = ((after - before) * dt_s)[:, None]
+    qpos1, qpos2 = qpos[before], qpos[after]
+    kinds = model.jnt_type
+    scalar = np.flatnonzero((kinds == mujoco.mjtJoint.mjJNT_HINGE) | (kinds == mujoco.mjtJoint.mjJNT_SLIDE))
+    qpos_adr, dof_adr = model.jnt_qposadr[scalar], model.jnt_dofadr[scalar]
+    qvel[:, dof_adr] = (qpos2[:, qpos_adr] - qpos1[:, qpos_adr]) / dt
+    for joint in np.flatnonzero((kinds == mujoco.mjtJoint.mjJNT_FREE) | (kinds == mujoco.mjtJoint.mjJNT_BALL)):
+        q, v = model.jnt_qposadr[joint], model.jnt_dofadr[joint]
+        if kinds[joint] == mujoco.mjtJoint.mjJNT_FREE:
+            qvel[:, v : v + 3] = (qpos2[:, q : q + 3] - qpos1[:, q : q + 3]) / dt
+            q, v = q + 3, v + 3
+        qvel[:, v : v + 3] = quat_difference_rotvec(qpos2[:, q : q + 4], qpos1[:, q : q + 4]) * (1 / dt)
     return qvel
+
