@@ -14,10 +14,17 @@ so the contact counts are MuJoCo's.
 Per frame and pair, cheapest test first:
 
 1. **Bounding spheres** (``geom_rbound``, MuJoCo's first test too).
-2. **The pair's last separating axis**, kept in the frame of its first geom. A retargeted clip
-   moves little between frames, so that axis usually separates the pair again. It is tried on
-   the geoms' bounding boxes (``geom_aabb``) first, then on the shapes.
-3. **GJK steps** (the distance algorithm of Gilbert, Johnson and Keerthi) towards the origin on the
+2. **The gap last proven, less how far the two geoms can have moved since.** Each geom's travel
+   is summed frame by frame in the frame of a geom on the root-most body (the whole robot's
+   motion cancels): ``|dp| + rbound |dR|_F``, a bound on how far any of its points moved (the
+   Frobenius norm bounds the spectral one). A pair stays proven while its last proven gap exceeds
+   its threshold plus both geoms' travel since.
+3. **The pair's last separating axis**, kept in the frame of its first geom (of the two, the mesh
+   with more hull vertices). A retargeted clip moves little between frames, so that axis usually
+   separates the pair again. Along it the first geom's support is the one kept with the axis (its
+   direction in that geom's frame is the same), and the second geom is tried on its bounding box
+   (``geom_aabb``), then on its shape.
+4. **GJK steps** (the distance algorithm of Gilbert, Johnson and Keerthi) towards the origin on the
    pair's Minkowski difference, each costing two support calls, look for a new axis: the
    direction to the nearest point found. The search gives up after :data:`GJK_STEPS`, or
    :data:`RETRY_STEPS` for a pair that failed last time (in contact, most likely).
@@ -57,7 +64,8 @@ come apart soon finds an axis."""
 
 _FULL_SEARCH_EVERY = 8
 
-# Rounding changes the gaps by ~1e-16 m against the 1e-5 m tolerance, so sums may be reassociated
+# Rounding changes the gaps, kept supports and travel sums by ~1e-16 m a step (~1e-12 m over ten
+# thousand frames) against the 1e-5 m tolerance, so sums may be reassociated
 # and multiply-adds fused; no finite-math flags, and a 0/0 gives NaN (numpy's error model), which
 # fails every test it reaches: a NaN anywhere leaves its pair unproven.
 _FASTMATH = {"nsz", "arcp", "contract", "reassoc"}
@@ -71,7 +79,8 @@ class SeparationScreen:
     """The geom pairs of one model that MuJoCo may collide, and their geometry for support functions.
 
     Attributes:
-        pairs: ``(P, 2)`` geom ids.
+        pairs: ``(P, 2)`` geom ids, first the one with more hull vertices (its support along the
+            pair's axis is kept).
         threshold_m: ``(P,)`` pair margin (MuJoCo's: the larger geom margin) plus the tolerance
             (:data:`TOLERANCE_M`).
         sphere_bound_m: ``(P,)`` sum of the bounding-sphere radii plus ``threshold_m``.
@@ -80,6 +89,9 @@ class SeparationScreen:
         vert_start, vert_count: ``(ngeom,)`` a mesh geom's hull vertices in ``verts`` ``(V, 3)``
             (geom frame [m]); ``neighbour_start`` ``(V + 1,)`` and ``neighbours`` list each
             vertex's hull-graph neighbours (rows of ``verts``).
+        rbound_m: ``(ngeom,)`` bounding-sphere radii about the geom origins (``geom_rbound``) [m].
+        geoms: ``(G,)`` the geoms of the pairs; ``travel_frame_geom`` the one on the root-most body,
+            in whose frame travel is summed.
     """
 
     pairs: np.ndarray
@@ -94,6 +106,9 @@ class SeparationScreen:
     verts: np.ndarray
     neighbour_start: np.ndarray
     neighbours: np.ndarray
+    rbound_m: np.ndarray
+    geoms: np.ndarray
+    travel_frame_geom: int
 
     @classmethod
     def of_model(cls, model) -> SeparationScreen | None:
@@ -129,6 +144,9 @@ class SeparationScreen:
                 degrees.append(degree)
                 neighbours.append(local + num_verts)
                 num_verts += len(hull)
+        # the first geom of each pair keeps its support along the pair's axis: the one whose climb costs more
+        swap = vert_count[pairs[:, 1]] > vert_count[pairs[:, 0]]
+        pairs[swap] = pairs[swap][:, ::-1]
         return cls(
             pairs=pairs,
             threshold_m=threshold,
@@ -142,6 +160,9 @@ class SeparationScreen:
             verts=np.ascontiguousarray(np.concatenate(verts)),
             neighbour_start=np.concatenate([[0], np.cumsum(np.concatenate(degrees))]).astype(np.int64),
             neighbours=np.concatenate(neighbours).astype(np.int64),
+            rbound_m=np.array(model.geom_rbound, np.float64),
+            geoms=np.unique(pairs),
+            travel_frame_geom=int(min(np.unique(pairs), key=lambda g: (model.geom_bodyid[g] == 0, model.geom_bodyid[g], g))),
         )
 
     def unproven_geoms(self, geom_xpos: np.ndarray, geom_xmat: np.ndarray) -> np.ndarray:
@@ -154,7 +175,7 @@ class SeparationScreen:
         num_frames = len(geom_xpos)
         if mujoco.get_mjcb_contactfilter() is not None:
             unproven = np.zeros((num_frames, len(self.kind)), np.bool_)
-            unproven[:, np.unique(self.pairs)] = True
+            unproven[:, self.geoms] = True
             return unproven
         axis_local = np.zeros((len(self.pairs), 3))
         warm = self.vert_start[self.pairs].copy()
@@ -163,7 +184,8 @@ class SeparationScreen:
             np.ascontiguousarray(geom_xmat, np.float64).reshape(num_frames, -1, 3, 3),
             self.pairs, self.threshold_m, self.sphere_bound_m, self.kind, self.size, self.box_centre, self.box_half,
             self.vert_start, self.vert_count, self.verts, self.neighbour_start, self.neighbours, axis_local, warm,
-            np.zeros(len(self.pairs), np.int64), GJK_STEPS, RETRY_STEPS,
+            np.zeros(len(self.pairs)), np.zeros(len(self.pairs), np.int64), GJK_STEPS, RETRY_STEPS, self.rbound_m, self.geoms,
+            self.travel_frame_geom,
         )  # fmt: skip
 
 
@@ -292,15 +314,38 @@ def _rotate_back(geom_xmat, t, geom, x, y, z):
 @numba.njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
 def _unproven_geoms(
     geom_xpos, geom_xmat, pairs, threshold, sphere_bound, kind, size, box_centre, box_half, vert_start, vert_count,
-    verts, neighbour_start, neighbours, axis_local, warm, failures, max_steps, retry_steps,
+    verts, neighbour_start, neighbours, axis_local, warm, support_a, failures, max_steps, retry_steps, rbound, geoms,
+    frame_geom,
 ):
     """The screen over frames in order (see the module notes): ``(T, ngeom)`` bool, the geoms of the
     pairs it could not prove apart. The per-pair state arrays (``axis_local``, ``warm``,
-    ``failures``) carry from frame to frame."""
+    ``support_a``: the first geom's support along the axis, ``failures``) carry from frame to frame."""
     num_frames = geom_xpos.shape[0]
     unproven = np.zeros((num_frames, geom_xpos.shape[1]), np.bool_)
     simplex = np.empty((4, 3))
+    travel = np.zeros(geom_xpos.shape[1])  # each geom's travel bound since the first frame [m]
+    proven_base = np.full(pairs.shape[0], -np.inf)  # last proven gap plus both geoms' travel then [m]
+    last_pos = np.zeros((geom_xpos.shape[1], 3))
+    last_rot = np.zeros((geom_xpos.shape[1], 3, 3))
+    r = frame_geom
     for t in range(num_frames):
+        for g in geoms:
+            # pose in the frame geom's frame: R_r^T (p - p_r), R_r^T R
+            px = geom_xpos[t, g, 0] - geom_xpos[t, r, 0]
+            py = geom_xpos[t, g, 1] - geom_xpos[t, r, 1]
+            pz = geom_xpos[t, g, 2] - geom_xpos[t, r, 2]
+            qx, qy, qz = _rotate_back(geom_xmat, t, r, px, py, pz)
+            moved = 0.0
+            turned = 0.0
+            if t > 0:
+                moved = (qx - last_pos[g, 0]) ** 2 + (qy - last_pos[g, 1]) ** 2 + (qz - last_pos[g, 2]) ** 2
+            last_pos[g, 0], last_pos[g, 1], last_pos[g, 2] = qx, qy, qz
+            for j in range(3):
+                cx, cy, cz = _rotate_back(geom_xmat, t, r, geom_xmat[t, g, 0, j], geom_xmat[t, g, 1, j], geom_xmat[t, g, 2, j])
+                if t > 0:
+                    turned += (cx - last_rot[g, 0, j]) ** 2 + (cy - last_rot[g, 1, j]) ** 2 + (cz - last_rot[g, 2, j]) ** 2
+                last_rot[g, 0, j], last_rot[g, 1, j], last_rot[g, 2, j] = cx, cy, cz
+            travel[g] += np.sqrt(moved) + rbound[g] * np.sqrt(turned)
         for p in range(pairs.shape[0]):
             a, b = pairs[p, 0], pairs[p, 1]
             dx = geom_xpos[t, b, 0] - geom_xpos[t, a, 0]
@@ -312,10 +357,14 @@ def _unproven_geoms(
             if kind[a] == _UNSUPPORTED or kind[b] == _UNSUPPORTED:
                 unproven[t, a] = unproven[t, b] = True
                 continue
-            if axis_local[p, 0] == 0.0 and axis_local[p, 1] == 0.0 and axis_local[p, 2] == 0.0:
-                ux, uy, uz = dx, dy, dz
-            else:
+            if proven_base[p] - travel[a] - travel[b] > threshold[p]:
+                failures[p] = 0
+                continue
+            kept = not (axis_local[p, 0] == 0.0 and axis_local[p, 1] == 0.0 and axis_local[p, 2] == 0.0)
+            if kept:
                 ux, uy, uz = _rotate(geom_xmat, t, a, axis_local[p, 0], axis_local[p, 1], axis_local[p, 2])
+            else:
+                ux, uy, uz = dx, dy, dz
             separated = False
             num_simplex = 0
             for step in range(1 + (retry_steps if failures[p] % _FULL_SEARCH_EVERY else max_steps)):
@@ -323,21 +372,37 @@ def _unproven_geoms(
                 if norm <= threshold[p]:
                     break  # the pair is within its threshold, or the search point reached it
                 ux, uy, uz = ux / norm, uy / norm, uz / norm
-                if step == 0 and _box_gap(geom_xpos, geom_xmat, t, a, b, ux, uy, uz, box_centre, box_half) > threshold[p]:
-                    separated = True  # the geoms' bounding boxes already lie apart along the axis
-                    break
-                ax, ay, az, warm[p, 0] = _world_support(
-                    geom_xpos, geom_xmat, t, a, ux, uy, uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm[p, 0]
-                )
-                bx, by, bz, warm[p, 1] = _world_support(
-                    geom_xpos, geom_xmat, t, b, -ux, -uy, -uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm[p, 1]
-                )
+                if step == 0 and kept:
+                    # the kept axis is fixed in a's frame, so a's support along it is the one kept
+                    top_a = ux * geom_xpos[t, a, 0] + uy * geom_xpos[t, a, 1] + uz * geom_xpos[t, a, 2] + support_a[p]
+                    gap = _box_bottom(geom_xpos, geom_xmat, t, b, ux, uy, uz, box_centre, box_half) - top_a
+                    if gap > threshold[p]:
+                        separated = True  # b's bounding box already lies beyond a along the axis
+                        break
+                    bx, by, bz, warm[p, 1] = _world_support(
+                        geom_xpos, geom_xmat, t, b, -ux, -uy, -uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm[p, 1]
+                    )
+                    gap = ux * bx + uy * by + uz * bz - top_a
+                    if gap > threshold[p]:
+                        separated = True
+                        break
+                    ax, ay, az, warm[p, 0] = _world_support(
+                        geom_xpos, geom_xmat, t, a, ux, uy, uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm[p, 0]
+                    )
+                else:
+                    ax, ay, az, warm[p, 0] = _world_support(
+                        geom_xpos, geom_xmat, t, a, ux, uy, uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm[p, 0]
+                    )
+                    bx, by, bz, warm[p, 1] = _world_support(
+                        geom_xpos, geom_xmat, t, b, -ux, -uy, -uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm[p, 1]
+                    )
+                    gap = ux * (bx - ax) + uy * (by - ay) + uz * (bz - az)
+                    if gap > threshold[p]:
+                        separated = True
+                        kept = False  # a new axis, and a's support along it
+                        break
                 sx, sy, sz = bx - ax, by - ay, bz - az
-                gap = ux * sx + uy * sy + uz * sz
-                if gap > threshold[p]:
-                    separated = True
-                    break
-                if step > 0 and norm - gap <= _GJK_PROGRESS * norm:
+                if step > 0 and norm - ux * sx - uy * sy - uz * sz <= _GJK_PROGRESS * norm:
                     break  # converged: the pair is this close
                 # GJK: the point of the Minkowski difference B - A nearest the origin, on the simplex
                 simplex[num_simplex, 0], simplex[num_simplex, 1], simplex[num_simplex, 2] = sx, sy, sz
@@ -346,7 +411,10 @@ def _unproven_geoms(
             if not separated:
                 unproven[t, a] = unproven[t, b] = True
                 continue
-            axis_local[p, 0], axis_local[p, 1], axis_local[p, 2] = _rotate_back(geom_xmat, t, a, ux, uy, uz)
+            proven_base[p] = gap + travel[a] + travel[b]
+            if not kept:
+                axis_local[p, 0], axis_local[p, 1], axis_local[p, 2] = _rotate_back(geom_xmat, t, a, ux, uy, uz)
+                support_a[p] = ux * (ax - geom_xpos[t, a, 0]) + uy * (ay - geom_xpos[t, a, 1]) + uz * (az - geom_xpos[t, a, 2])
     return unproven
 
 
@@ -455,15 +523,9 @@ def _triangle_nearest(simplex, i, j, k):
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy")
-def _box_gap(geom_xpos, geom_xmat, t, a, b, ux, uy, uz, box_centre, box_half):
-    """Lower bound on the distance of geoms ``a`` and ``b`` along world axis ``u``: the gap between their
-    bounding boxes (``geom_aabb``, each in its geom's frame) projected on ``u``."""
-    wx, wy, wz = _rotate_back(geom_xmat, t, a, ux, uy, uz)
-    top_a = ux * geom_xpos[t, a, 0] + uy * geom_xpos[t, a, 1] + uz * geom_xpos[t, a, 2]
-    top_a += wx * box_centre[a, 0] + wy * box_centre[a, 1] + wz * box_centre[a, 2]
-    top_a += abs(wx) * box_half[a, 0] + abs(wy) * box_half[a, 1] + abs(wz) * box_half[a, 2]
+def _box_bottom(geom_xpos, geom_xmat, t, b, ux, uy, uz, box_centre, box_half):
+    """Least ``u.x`` over geom ``b``'s bounding box (``geom_aabb``, in its frame) in frame ``t``, for world unit axis ``u``."""
     wx, wy, wz = _rotate_back(geom_xmat, t, b, ux, uy, uz)
-    bottom_b = ux * geom_xpos[t, b, 0] + uy * geom_xpos[t, b, 1] + uz * geom_xpos[t, b, 2]
-    bottom_b += wx * box_centre[b, 0] + wy * box_centre[b, 1] + wz * box_centre[b, 2]
-    bottom_b -= abs(wx) * box_half[b, 0] + abs(wy) * box_half[b, 1] + abs(wz) * box_half[b, 2]
-    return bottom_b - top_a
+    bottom = ux * geom_xpos[t, b, 0] + uy * geom_xpos[t, b, 1] + uz * geom_xpos[t, b, 2]
+    bottom += wx * box_centre[b, 0] + wy * box_centre[b, 1] + wz * box_centre[b, 2]
+    return bottom - (abs(wx) * box_half[b, 0] + abs(wy) * box_half[b, 1] + abs(wz) * box_half[b, 2])
