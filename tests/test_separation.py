@@ -237,3 +237,23 @@ def test_models_with_explicit_pairs_get_no_screen():
         GAP_XML.replace("<contact>", '<contact><pair geom1="left_box" geom2="right_mesh" margin="0.02"/>')
     )
     assert SeparationScreen.of_model(model) is None
+
+
+def test_a_model_without_collidable_pairs_has_every_frame_free():
+    """A model in which MuJoCo's filters pair no geoms (Menagerie's Apollo is one): here one body's
+    two geoms."""
+    model = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><body><freejoint/><geom size="0.1"/><geom type="box" size="0.1 0.1 0.1"/></body></worldbody></mujoco>'
+    )
+    screen = SeparationScreen.of_model(model)
+    assert len(screen.pairs) == 0
+    qpos = np.tile(model.qpos0, (5, 1))
+    qpos[:, 2] = np.linspace(0.0, 1.0, 5)
+    data = mujoco.MjData(model)
+    geom_xpos, geom_xmat = np.empty((5, model.ngeom, 3)), np.empty((5, model.ngeom, 9))
+    for t, q in enumerate(qpos):
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        geom_xpos[t], geom_xmat[t] = data.geom_xpos, data.geom_xmat
+    assert not screen.unproven_geoms(geom_xpos, geom_xmat).any()
+    np.testing.assert_array_equal(mujoco_contacts(model, qpos), 0)

@@ -162,7 +162,7 @@ class SeparationScreen:
             neighbours=np.concatenate(neighbours).astype(np.int64),
             rbound_m=np.array(model.geom_rbound, np.float64),
             geoms=np.unique(pairs),
-            travel_frame_geom=int(min(np.unique(pairs), key=lambda g: (model.geom_bodyid[g] == 0, model.geom_bodyid[g], g))),
+            travel_frame_geom=int(min(np.unique(pairs), key=lambda g: (model.geom_bodyid[g] == 0, model.geom_bodyid[g], g), default=0)),
         )
 
     def unproven_geoms(self, geom_xpos: np.ndarray, geom_xmat: np.ndarray) -> np.ndarray:
