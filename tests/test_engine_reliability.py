@@ -8,6 +8,7 @@ import os
 import shutil
 import signal
 import subprocess
+import time
 
 import pytest
 from cli_procs import ForkServer
@@ -53,6 +54,24 @@ def test_ctrl_c_exits_130_keeps_published_units_and_the_rerun_resumes(tmp_path):
     assert "all outputs match" in run_cli(tmp_path, "verify").stdout
     resumed = run_cli(tmp_path, "run", *SLOW, "-j", "1")
     assert f"units {6 - done} built / {done} reused" in resumed.stderr
+
+
+def test_stopping_the_pool_leaves_no_worker_or_manager_thread_for_the_exit_hook_to_race():
+    # Python < 3.12 wakes a still-running manager thread at exit without a lock; after a stop
+    # nothing of the pool may still run (an exited manager has closed its pipe, the hook skips it)
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from crossbfm.pipeline.executor import _stop_workers
+
+    pool = ProcessPoolExecutor(2, mp_context=get_context("spawn"))
+    futures = [pool.submit(time.sleep, 30) for _ in range(4)]
+    _wait_for(lambda: len(pool._processes) == 2 and any(f.running() for f in futures))
+    processes = list(pool._processes.values())
+    manager = pool._executor_manager_thread
+    _stop_workers(pool)
+    assert not any(process.is_alive() for process in processes)
+    assert not manager.is_alive()
 
 
 def test_kill_9_during_force_keeps_the_old_outputs_and_the_rerun_finishes(tmp_path):

@@ -147,16 +147,23 @@ def _init_worker() -> None:
 def _stop_workers(pool: ProcessPoolExecutor) -> None:
     """Cancel what has not started and terminate the workers now (their units are not published;
     their temp folders are cleared by the next run, their resumable state is kept)."""
+    # shutdown() forgets both the processes and the thread that manages them
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    manager = getattr(pool, "_executor_manager_thread", None)
     terminate = getattr(pool, "terminate_workers", None)  # Python >= 3.14
     if terminate is not None:
         terminate()
-        return
-    processes = list((getattr(pool, "_processes", None) or {}).values())  # shutdown() forgets them
-    pool.shutdown(wait=False, cancel_futures=True)
-    for process in processes:
-        process.terminate()
+    else:
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
     for process in processes:
         process.join(timeout=5)
+    if manager is not None:
+        # Before Python 3.12 the interpreter's exit hook wakes the manager thread without a lock
+        # while that thread may be closing its wake-up pipe ("OSError: Bad file descriptor" on
+        # exit); once the thread has finished, the pipe is closed and the hook does nothing.
+        manager.join(timeout=5)
 
 
 class LocalProcessExecutor:
