@@ -62,3 +62,19 @@ def test_ci_starts_from_a_fresh_environment_and_activates_nothing():
     assert f"rm -rf {env}" in lines, f".ci/run does not remove {env} first"
     assert lines.index(f"rm -rf {env}") < lines.index(command) == len(lines) - 1, \
         f".ci/run must remove {env}, then end with the test command (its exit status is the script's)"
+
+
+def test_the_installed_mujoco_package_is_one_distribution_on_the_pinned_line():
+    # A second distribution writing into the `mujoco` folder (mjviser >= 0.0.17 asks for
+    # mujoco-core 4.x) leaves 3.11's files and the other version's mixed, whichever came last.
+    from importlib import metadata
+
+    import mujoco
+
+    writers = sorted(
+        {dist.metadata["Name"] for dist in metadata.distributions() for file in dist.files or () if file.parts[0] == "mujoco"}
+    )
+    assert writers == ["mujoco"], f"distributions installing files into mujoco/: {writers}"
+    pinned = next(line for line in (ROOT / "scripts" / "constraints.txt").read_text().splitlines() if line.startswith("mujoco~="))
+    line = pinned.removeprefix("mujoco~=").rsplit(".", 1)[0]  # mujoco~=3.11.0: the 3.11 line
+    assert mujoco.__version__.startswith(f"{line}.") and mujoco.mj_versionString() == mujoco.__version__
