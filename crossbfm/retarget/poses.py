@@ -1,7 +1,8 @@
 """The post-IK pass: body and geom poses of every frame of a retargeted clip, and its self-contacts.
 
-One ``mj_kinematics`` per frame, each pose array copied into a ``(T, ...)`` array; everything the
-metrics read afterwards (key bodies, lowest points, slip) is numpy over all frames.
+One ``mj_kinematics`` per frame, each pose array copied into a ``(T, ...)`` array, in one
+compiled loop (:func:`crossbfm.robots.mujoco_frames.kinematics_frames`); everything the metrics
+read afterwards (key bodies, lowest points, slip) is numpy over all frames.
 
 Self-contacts are MuJoCo's ``ncon`` after ``mj_collision``. The robot's separating-plane screen
 (:mod:`crossbfm.robots.separation`) first proves geom pairs apart from the poses of all frames
@@ -101,34 +102,36 @@ def clip_poses(robot: RobotModel, qpos: np.ndarray, *, self_contacts: bool = Tru
     """Kinematics of ``qpos`` ``(T, nq)`` and, if ``self_contacts``, MuJoCo's contact count per frame."""
     import mujoco
 
+    from crossbfm.robots.mujoco_frames import kinematics_frames  # imports numba: only where it is used
+
     model = robot.model
-    screen = robot.separation if self_contacts else None
     data = mujoco.MjData(model)
-    num_frames = len(qpos)
-    body_xpos = np.empty((num_frames, model.nbody, 3))
-    body_xmat = np.empty((num_frames, model.nbody, 9))
-    geom_xpos = np.empty((num_frames, model.ngeom, 3))
-    geom_xmat = np.empty((num_frames, model.ngeom, 9))
-    contacts = np.zeros(num_frames, dtype=np.int64) if self_contacts else None
-    # views of data's buffers, taken once: each attribute read builds a new array object
-    data_qpos, data_xpos, data_xmat, data_geom_xpos, data_geom_xmat = data.qpos, data.xpos, data.xmat, data.geom_xpos, data.geom_xmat
-    kinematics, collision = mujoco.mj_kinematics, mujoco.mj_collision
-    collide_every_frame = self_contacts and screen is None
-    with bounding_volume_marks_off(model):
-        for t in range(num_frames):
-            data_qpos[:] = qpos[t]
-            kinematics(model, data)
-            body_xpos[t], body_xmat[t], geom_xpos[t], geom_xmat[t] = data_xpos, data_xmat, data_geom_xpos, data_geom_xmat
-            if collide_every_frame:
-                collision(model, data)
-                contacts[t] = data.ncon
-    if screen is not None:
+    poses = kinematics_frames(model, data, qpos, ("xpos", "xmat", "geom_xpos", "geom_xmat"))
+    body_xpos, body_xmat, geom_xpos, geom_xmat = poses.values()
+    if not self_contacts:
+        return ClipPoses(body_xpos, body_xmat, geom_xpos, geom_xmat, None)
+    contacts = np.zeros(len(qpos), dtype=np.int64)
+    screen = robot.separation
+    if screen is None:
+        with bounding_volume_marks_off(model):
+            _count_contacts(model, data, qpos, range(len(qpos)), contacts)
+    else:
         unproven = screen.unproven_geoms(geom_xpos, geom_xmat)
         with own_collision_model(robot) as partial, bounding_volume_marks_off(partial), colliding_geoms_only(partial) as collide_only:  # fmt: skip
-            for t in np.flatnonzero(unproven.any(axis=1)):
-                data_qpos[:] = qpos[t]
-                kinematics(partial, data)
-                collide_only(unproven[t])
-                collision(partial, data)
-                contacts[t] = data.ncon
+            frames = np.flatnonzero(unproven.any(axis=1))
+            _count_contacts(partial, data, qpos, frames, contacts, lambda t: collide_only(unproven[t]))
     return ClipPoses(body_xpos, body_xmat, geom_xpos, geom_xmat, contacts)
+
+
+def _count_contacts(model, data, qpos: np.ndarray, frames, contacts: np.ndarray, before_collision=None) -> None:
+    """``contacts[t]`` = ``ncon`` after ``mj_kinematics`` and ``mj_collision`` of ``qpos[t]`` on
+    ``model``, for each of ``frames``; ``before_collision(t)`` first, if given."""
+    import mujoco
+
+    for t in frames:
+        data.qpos[:] = qpos[t]
+        mujoco.mj_kinematics(model, data)
+        if before_collision is not None:
+            before_collision(t)
+        mujoco.mj_collision(model, data)
+        contacts[t] = data.ncon

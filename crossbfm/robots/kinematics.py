@@ -52,15 +52,11 @@ def body_poses_w(model, qpos: np.ndarray, where: str = "motion") -> BodyTrajecto
     """Body poses of every frame (``mj_kinematics`` per frame); ``qpos`` is ``(T, nq)``."""
     import mujoco
 
+    from crossbfm.robots.mujoco_frames import kinematics_frames
+
     qpos = _check_qpos(model, qpos, where)
-    data = mujoco.MjData(model)
-    pos = np.empty((len(qpos), model.nbody - 1, 3))
-    quat = np.empty((len(qpos), model.nbody - 1, 4))
-    for t, q in enumerate(qpos):
-        data.qpos[:] = q
-        mujoco.mj_kinematics(model, data)
-        pos[t] = data.xpos[1:]
-        quat[t] = data.xquat[1:]
+    poses = kinematics_frames(model, mujoco.MjData(model), qpos, ("xpos", "xquat"))
+    pos, quat = np.ascontiguousarray(poses["xpos"][:, 1:]), np.ascontiguousarray(poses["xquat"][:, 1:])
     return BodyTrajectories(body_names(model), pos, quat)
 
 
@@ -74,27 +70,16 @@ def body_trajectories_w(model, qpos: np.ndarray, qvel: np.ndarray, where: str = 
     """
     import mujoco
 
+    from crossbfm.robots.mujoco_frames import kinematics_frames
+
     qpos = _check_qpos(model, qpos, where)
     qvel = np.asarray(qvel, dtype=np.float64)
     if qvel.shape != (len(qpos), model.nv):
         raise InputError(f"{where}: qvel must be ({len(qpos)}, {model.nv}), got {qvel.shape}")
-    data = mujoco.MjData(model)
-    num_frames, num_bodies = len(qpos), model.nbody - 1
-    root_of_body = model.body_rootid[1:]
-    pos = np.empty((num_frames, num_bodies, 3))
-    quat = np.empty((num_frames, num_bodies, 4))
-    cvel = np.empty((num_frames, num_bodies, 6))  # [angular, linear] at the root subtree's COM
-    com = np.empty((num_frames, num_bodies, 3))
-    for t in range(num_frames):
-        data.qpos[:] = qpos[t]
-        data.qvel[:] = qvel[t]
-        mujoco.mj_kinematics(model, data)
-        mujoco.mj_comPos(model, data)
-        mujoco.mj_comVel(model, data)
-        pos[t] = data.xpos[1:]
-        quat[t] = data.xquat[1:]
-        cvel[t] = data.cvel[1:]
-        com[t] = data.subtree_com[root_of_body]
+    frames = kinematics_frames(model, mujoco.MjData(model), qpos, ("xpos", "xquat", "cvel", "subtree_com"), qvel)
+    pos, quat = np.ascontiguousarray(frames["xpos"][:, 1:]), np.ascontiguousarray(frames["xquat"][:, 1:])
+    cvel = frames["cvel"][:, 1:]  # [angular, linear] at the root subtree's COM
+    com = frames["subtree_com"][:, model.body_rootid[1:]]
     ang = cvel[..., :3]
     lin = cvel[..., 3:] + np.cross(ang, pos - com)
     return BodyTrajectories(body_names(model), pos, quat, lin, ang)
