@@ -145,10 +145,10 @@ def quat_to_angular_velocity(q: np.ndarray, dt_s: float) -> np.ndarray:
     return omega[..., 1:]
 
 
-
 def quat_difference_rotvec(quat_a: np.ndarray, quat_b: np.ndarray) -> np.ndarray:
-    """Rotation vectors [rad] ``r`` with ``quat_b * quat(r) = quat_a``, for unit quaternions: MuJoCo's ``mju_subQuat`` with its operations in its order, so the same bits
-    (angle in ``[-pi, pi]``; axis x where the rotation is null)."""
+    """Rotation vectors [rad] ``r`` with ``quat_b * quat(r) = quat_a``, for unit quaternions:
+    MuJoCo's ``mju_subQuat`` with its operations in its order, so the same bits (angle in
+    ``[-pi, pi]``; axis x where the rotation is null)."""
     w, x, y, z = np.moveaxis(quat_mul(quat_conj(quat_b), quat_a), -1, 0)
     sin_half = np.sqrt(x * x + y * y + z * z)
     null = sin_half < 1e-15  # MuJoCo's mjMINVAL
@@ -158,6 +158,7 @@ def quat_difference_rotvec(quat_a: np.ndarray, quat_b: np.ndarray) -> np.ndarray
     angle = 2 * np.array([math.atan2(s, c) for s, c in zip(sin_half.ravel().tolist(), w.ravel().tolist(), strict=True)]).reshape(w.shape)
     angle = np.where(angle > math.pi, angle - 2 * math.pi, angle)
     return axis * angle[..., None]
+
 
 def xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
     return np.concatenate([q[..., 3:], q[..., :3]], axis=-1)

@@ -221,4 +221,3 @@ def finite_difference_qvel(model, qpos: np.ndarray, dt_s: float) -> np.ndarray:
             q, v = q + 3, v + 3
         qvel[:, v : v + 3] = quat_difference_rotvec(qpos2[:, q : q + 4], qpos1[:, q : q + 4]) * (1 / dt)
     return qvel
-

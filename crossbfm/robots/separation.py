@@ -132,7 +132,8 @@ class SeparationScreen:
         vert_count = np.zeros(model.ngeom, np.int64)
         verts, degrees, neighbours = [np.zeros((0, 3))], [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
         num_verts = 0
-        for geom in np.unique(pairs):
+        geoms = np.unique(pairs)  # the geoms of some pair
+        for geom in geoms:
             geom_type = mujoco.mjtGeom(model.geom_type[geom])
             if geom_type in primitive:
                 kind[geom] = primitive[geom_type]
@@ -161,8 +162,8 @@ class SeparationScreen:
             neighbour_start=np.concatenate([[0], np.cumsum(np.concatenate(degrees))]).astype(np.int64),
             neighbours=np.concatenate(neighbours).astype(np.int64),
             rbound_m=np.array(model.geom_rbound, np.float64),
-            geoms=np.unique(pairs),
-            travel_frame_geom=int(min(np.unique(pairs), key=lambda g: (model.geom_bodyid[g] == 0, model.geom_bodyid[g], g), default=0)),
+            geoms=geoms,
+            travel_frame_geom=int(min(geoms, key=lambda g: (model.geom_bodyid[g] == 0, model.geom_bodyid[g], g), default=0)),
         )
 
     def unproven_geoms(self, geom_xpos: np.ndarray, geom_xmat: np.ndarray) -> np.ndarray:
