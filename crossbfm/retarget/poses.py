@@ -6,10 +6,11 @@ read afterwards (key bodies, lowest points, slip) is numpy over all frames.
 
 Self-contacts are MuJoCo's ``ncon`` after ``mj_collision``. The robot's separating-plane screen
 (:mod:`crossbfm.robots.separation`) first proves geom pairs apart from the poses of all frames
-(G1 walking: 97 % of frames wholly, in about 13-25 µs a frame, against 50-100 µs for
-``mj_collision``). Only the frames with unproven pairs run ``mj_collision``, and only the geoms of
-those pairs collide there (:func:`colliding_geoms_only`): every pair left out is proven apart, so
-the counts are the ones ``mj_collision`` gives on the whole model.
+(G1 walking: 97 % of frames wholly, in about 6 µs a frame, against 30-50 µs for
+``mj_collision``). Only the frames with unproven pairs run ``mj_collision``, in a compiled loop
+(:func:`crossbfm.robots.mujoco_frames.contact_counts`), and only the geoms of those pairs collide
+there: every pair left out is proven apart, so the counts are the ones ``mj_collision`` gives on
+the whole model.
 
 ``mj_collision`` runs with the model's ``vis.global.bvactive`` off: that viewer flag makes every
 call clear (and mark) the activity flag of every bounding-volume node of every mesh, visual ones
@@ -23,7 +24,7 @@ import contextlib
 import copy
 import threading
 import weakref
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,7 +60,7 @@ _OWN_COLLISION_MODELS_LOCK = threading.Lock()
 
 @contextlib.contextmanager
 def own_collision_model(robot: RobotModel) -> Iterator[object]:
-    """A copy of the robot's ``MjModel`` for :func:`colliding_geoms_only` to edit, one user at a time:
+    """A copy of the robot's ``MjModel`` whose collision bits the contact count edits, one user at a time:
     the robot's own model stays as it is for anything else using it (made once per robot and
     process, ~0.1 s on G1)."""
     with _OWN_COLLISION_MODELS_LOCK:
@@ -68,23 +69,6 @@ def own_collision_model(robot: RobotModel) -> Iterator[object]:
         model, lock = _OWN_COLLISION_MODELS[robot]
     with lock:
         yield model
-
-
-@contextlib.contextmanager
-def colliding_geoms_only(model) -> Iterator[Callable[[np.ndarray], None]]:
-    """Inside the block, ``collide_only(mask)`` leaves ``contype``/``conaffinity`` set on the geoms of
-    ``mask`` ``(ngeom,)`` alone (zero on the rest); the model's own bits are restored after."""
-    contype, conaffinity = model.geom_contype, model.geom_conaffinity
-    own_contype, own_conaffinity = contype.copy(), conaffinity.copy()
-
-    def collide_only(mask: np.ndarray) -> None:
-        np.multiply(own_contype, mask, out=contype)
-        np.multiply(own_conaffinity, mask, out=conaffinity)
-
-    try:
-        yield collide_only
-    finally:
-        contype[:], conaffinity[:] = own_contype, own_conaffinity
 
 
 @contextlib.contextmanager
@@ -102,7 +86,7 @@ def clip_poses(robot: RobotModel, qpos: np.ndarray, *, self_contacts: bool = Tru
     """Kinematics of ``qpos`` ``(T, nq)`` and, if ``self_contacts``, MuJoCo's contact count per frame."""
     import mujoco
 
-    from crossbfm.robots.mujoco_frames import kinematics_frames  # imports numba: only where it is used
+    from crossbfm.robots.mujoco_frames import contact_counts, kinematics_frames  # imports numba: only where it is used
 
     model = robot.model
     data = mujoco.MjData(model)
@@ -110,28 +94,12 @@ def clip_poses(robot: RobotModel, qpos: np.ndarray, *, self_contacts: bool = Tru
     body_xpos, body_xmat, geom_xpos, geom_xmat = poses.values()
     if not self_contacts:
         return ClipPoses(body_xpos, body_xmat, geom_xpos, geom_xmat, None)
-    contacts = np.zeros(len(qpos), dtype=np.int64)
     screen = robot.separation
     if screen is None:
         with bounding_volume_marks_off(model):
-            _count_contacts(model, data, qpos, range(len(qpos)), contacts)
+            contacts = contact_counts(model, data, qpos, np.arange(len(qpos)))
     else:
         unproven = screen.unproven_geoms(geom_xpos, geom_xmat)
-        with own_collision_model(robot) as partial, bounding_volume_marks_off(partial), colliding_geoms_only(partial) as collide_only:  # fmt: skip
-            frames = np.flatnonzero(unproven.any(axis=1))
-            _count_contacts(partial, data, qpos, frames, contacts, lambda t: collide_only(unproven[t]))
+        with own_collision_model(robot) as partial, bounding_volume_marks_off(partial):
+            contacts = contact_counts(partial, data, qpos, np.flatnonzero(unproven.any(axis=1)), unproven)
     return ClipPoses(body_xpos, body_xmat, geom_xpos, geom_xmat, contacts)
-
-
-def _count_contacts(model, data, qpos: np.ndarray, frames, contacts: np.ndarray, before_collision=None) -> None:
-    """``contacts[t]`` = ``ncon`` after ``mj_kinematics`` and ``mj_collision`` of ``qpos[t]`` on
-    ``model``, for each of ``frames``; ``before_collision(t)`` first, if given."""
-    import mujoco
-
-    for t in frames:
-        data.qpos[:] = qpos[t]
-        mujoco.mj_kinematics(model, data)
-        if before_collision is not None:
-            before_collision(t)
-        mujoco.mj_collision(model, data)
-        contacts[t] = data.ncon

@@ -2,14 +2,15 @@
 
 Every body counts: its collision geoms, or, where a body has none (a forearm or a thigh drawn but
 never given a collision shape), its visual geoms, so a hand pushed through the floor is seen by
-the lowest point, the penetration metric and the ground shift alike. Lowest points are exact for MuJoCo's primitives; a collision mesh is reduced to its extreme
-vertices along 256 evenly spread directions (measured error under 1 mm on the G1 links,
-tests/test_robots.py checks it against all vertices), vectorised over
-frames, so a whole clip costs a few small matrix products per geom.
+the lowest point, the penetration metric and the ground shift alike. Lowest points are exact for
+MuJoCo's primitives; a collision mesh is reduced to its extreme vertices along 256 evenly spread
+directions (measured error under 1 mm on the G1 links, tests/test_robots.py checks it against all
+vertices). A clip's lowest points are one compiled loop over its frames.
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 
@@ -64,59 +65,99 @@ class CollisionGeometry:
                 vertices = np.asarray(model.mesh_vert[start : start + count], dtype=np.float64)
                 extreme = np.unique(np.argmax(_DIRECTIONS @ vertices.T, axis=1))
                 self.hull_vertices[k] = np.ascontiguousarray(vertices[extreme].T)  # (3, V)
-        # per mesh: its farthest extreme vertex from the geom origin [m], and the extreme vertices
-        # along the six axis directions (a cheap upper bound of its lowest point)
-        self._reach_m = {k: float(np.linalg.norm(v, axis=0).max()) for k, v in self.hull_vertices.items()}
-        self._probe_vertices = {
-            k: np.ascontiguousarray(v[:, np.unique(np.concatenate([v.argmin(axis=1), v.argmax(axis=1)]))])
-            for k, v in self.hull_vertices.items()
-        }
+        # the meshes' extreme vertices in one (V, 3) array: geom k's are rows vert_start[k]:vert_start[k + 1];
+        # its farthest from the geom origin [m] (inf: not a mesh), and first the extreme vertices along
+        # the six axis directions (a cheap upper bound of its lowest point), rows probe_start[k]:probe_start[k + 1]
+        verts, probes = [np.zeros((0, 3))], [np.zeros((0, 3))]
+        self._reach_m = np.full(len(self.geom_ids), np.inf)
+        for k, v in self.hull_vertices.items():
+            self._reach_m[k] = float(np.linalg.norm(v, axis=0).max())
+        for k in range(len(self.geom_ids)):
+            v = self.hull_vertices.get(k, np.zeros((3, 0)))
+            verts.append(v.T)
+            probes.append(v[:, np.unique(np.concatenate([v.argmin(axis=1), v.argmax(axis=1)]))].T if v.size else v.T)
+        self._vert_start = np.cumsum([0] + [len(v) for v in verts[1:]]).astype(np.int64)
+        self._probe_start = np.cumsum([0] + [len(v) for v in probes[1:]]).astype(np.int64)
+        self._verts = np.ascontiguousarray(np.concatenate(verts))
+        self._probes = np.ascontiguousarray(np.concatenate(probes))
+        self._kinds = self.types.astype(np.int64)
+        self._sizes = np.ascontiguousarray(self.sizes, np.float64)
 
-    def lowest_point_z(self, geom_xpos: np.ndarray, geom_xmat: np.ndarray, bodies: np.ndarray | None = None) -> np.ndarray:
+    def lowest_point_z(
+        self, geom_xpos: np.ndarray, geom_xmat: np.ndarray, bodies: np.ndarray | None = None
+    ) -> np.ndarray:
         """``(T,)`` lowest world z [m] of the ground-contact geoms (of ``bodies`` only, if given).
 
         A mesh's extreme vertices are searched only on the frames where the mesh could hold the
         lowest point: where its centre minus its reach (the farthest extreme vertex) is not above
         an upper bound of the answer (the primitives' exact lowest points and each mesh's lowest
         probe vertex). On the other frames it cannot be the minimum, so the result is the same
-        number as searching every frame, in about a fifth of the time on a walking G1.
+        number as searching every frame, in about a fifth of the time on a walking G1. One
+        compiled loop over frames: on a retargeted G1 walk, 1.1-1.3 µs a frame against 2.0-2.3
+        for numpy over all frames geom by geom (same process, best of 7); boxes and meshes may
+        differ from numpy's products in the last bit (1e-17 m).
 
         Args:
             geom_xpos: ``(T, ngeom, 3)`` geom positions (``data.geom_xpos`` per frame).
             geom_xmat: ``(T, ngeom, 9)`` geom rotations (``data.geom_xmat`` per frame).
         """
-        lowest = np.full(geom_xpos.shape[0], np.inf)
-        meshes: list[tuple[int, np.ndarray, np.ndarray]] = []  # (k, z, row) searched once the bound is known
-        for k, g in enumerate(self.geom_ids):
-            if bodies is not None and self.geom_body[k] not in bodies:
+        used = np.ones(len(self.geom_ids), np.bool_) if bodies is None else np.isin(self.geom_body, bodies)
+        return _lowest_point_z(
+            np.ascontiguousarray(geom_xpos, np.float64), np.ascontiguousarray(geom_xmat, np.float64), self.geom_ids,
+            used, self._kinds, self._sizes, self._vert_start, self._verts, self._probe_start, self._probes, self._reach_m,
+        )  # fmt: skip
+
+
+@numba.njit(cache=True)
+def _lowest_point_z(
+    geom_xpos, geom_xmat, geom_ids, used, kinds, sizes, vert_start, verts, probe_start, probes, reach
+):  # pragma: no cover (compiled)
+    num_frames = geom_xpos.shape[0]
+    lowest = np.full(num_frames, np.inf)
+    for t in range(num_frames):
+        low_t = np.inf
+        for k in range(len(geom_ids)):  # the primitives' exact lowest points
+            if not used[k]:
                 continue
-            z = geom_xpos[:, g, 2]
-            row = geom_xmat[:, g].reshape(-1, 3, 3)[:, 2, :]  # (T, 3) world z of each local axis
-            size = self.sizes[k]
-            kind = self.types[k]
+            g, kind = geom_ids[k], kinds[k]
+            z = geom_xpos[t, g, 2]
+            r0, r1, r2 = geom_xmat[t, g, 6], geom_xmat[t, g, 7], geom_xmat[t, g, 8]  # world z of each geom axis
+            s0, s1, s2 = sizes[k, 0], sizes[k, 1], sizes[k, 2]
             if kind == _SPHERE:
-                low = z - size[0]
+                low = z - s0
             elif kind == _CAPSULE:
-                low = z - size[0] - size[1] * np.abs(row[:, 2])
+                low = z - s0 - s1 * abs(r2)
             elif kind == _ELLIPSOID:
-                low = z - np.sqrt(np.sum((size * row) ** 2, axis=-1))
+                low = z - np.sqrt((s0 * r0) ** 2 + (s1 * r1) ** 2 + (s2 * r2) ** 2)
             elif kind == _CYLINDER:
-                low = z - size[1] * np.abs(row[:, 2]) - size[0] * np.sqrt(np.clip(1.0 - row[:, 2] ** 2, 0.0, 1.0))
+                low = z - s1 * abs(r2) - s0 * np.sqrt(min(max(1.0 - r2 * r2, 0.0), 1.0))
             elif kind == _BOX:
-                low = z - np.abs(row) @ size
-            elif kind == _MESH:
-                meshes.append((k, z, row))
-                continue
+                low = z - (abs(r0) * s0 + abs(r1) * s1 + abs(r2) * s2)
             else:
                 continue
-            lowest = np.minimum(lowest, low)
-        # an upper bound of the answer: any vertex is at or above its mesh's lowest point
-        bound = lowest.copy()
-        for k, z, row in meshes:
-            bound = np.minimum(bound, z + np.min(row @ self._probe_vertices[k], axis=-1))
-        for k, z, row in meshes:
-            frames = np.flatnonzero(z - self._reach_m[k] <= bound + _BOUND_SLACK_M)
-            if frames.size:
-                low = z[frames] + np.min(row[frames] @ self.hull_vertices[k], axis=-1)
-                lowest[frames] = np.minimum(lowest[frames], low)
-        return lowest
+            low_t = min(low_t, low)
+        bound = low_t  # an upper bound of the answer: any vertex is at or above its mesh's lowest point
+        for k in range(len(geom_ids)):
+            if used[k] and kinds[k] == _MESH:
+                bound = min(
+                    bound,
+                    _lowest_vertex_z(geom_xpos, geom_xmat, t, geom_ids[k], probes, probe_start[k], probe_start[k + 1]),
+                )
+        for k in range(len(geom_ids)):
+            if used[k] and kinds[k] == _MESH and geom_xpos[t, geom_ids[k], 2] - reach[k] <= bound + _BOUND_SLACK_M:
+                low_t = min(
+                    low_t,
+                    _lowest_vertex_z(geom_xpos, geom_xmat, t, geom_ids[k], verts, vert_start[k], vert_start[k + 1]),
+                )
+        lowest[t] = low_t
+    return lowest
+
+
+@numba.njit(cache=True, inline="always")
+def _lowest_vertex_z(geom_xpos, geom_xmat, t, g, verts, start, stop):  # pragma: no cover (compiled)
+    """Least world z over the rows ``start:stop`` of ``verts`` (geom ``g``'s frame) in frame ``t``."""
+    r0, r1, r2 = geom_xmat[t, g, 6], geom_xmat[t, g, 7], geom_xmat[t, g, 8]
+    least = np.inf
+    for v in range(start, stop):
+        least = min(least, r0 * verts[v, 0] + r1 * verts[v, 1] + r2 * verts[v, 2])
+    return geom_xpos[t, g, 2] + least

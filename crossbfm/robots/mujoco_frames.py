@@ -10,12 +10,22 @@ retargeted G1 walk (2-core machine, one process, the two alternating, best of 7)
 retarget's pose pass 5.5 -> 4.0 µs a frame, body poses and velocities (``mj_comPos``,
 ``mj_comVel``) 11.0 -> 5.8 µs.
 
-``mj_kinematics``, ``mj_comPos`` and ``mj_comVel`` raise no MuJoCo error on a compiled model;
-one raised inside the loop would not reach Python as an exception.
+:func:`contact_counts` does the same for ``mj_collision`` on chosen frames, with a per-frame set
+of collidable geoms (the retarget's self-contacts on the frames the separation screen leaves),
+reading ``ncon`` through a view on the ``mjData`` struct. Besides the geoms' bits it masks the
+bodies' (``body_contype``/``body_conaffinity``, the OR over their geoms, which MuJoCo's broadphase
+filters bodies on). On the unproven frames of a retargeted walk (best of 7, same process), that
+takes ``mj_kinematics`` plus ``mj_collision`` from 29.6 to 24.5 µs a frame on G1 (mostly two mesh
+pairs) and from 14.1 to 12.9 on T1.
+
+``mj_kinematics``, ``mj_comPos``, ``mj_comVel`` and ``mj_collision`` raise no MuJoCo error on a
+compiled model (a contact buffer overflow is a warning); one raised inside the loop would not
+reach Python as an exception.
 """
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import sys
 from collections.abc import Sequence
@@ -118,3 +128,102 @@ def kinematics_frames(
             tuple(result.reshape(num_frames, -1) for result in results.values()),
         )
     return results
+
+
+@numba.njit(cache=True)
+def _contact_counts(
+    model_address,
+    data_address,
+    qpos,
+    frames,
+    collidable,
+    own_contype,
+    own_conaffinity,
+    contype,
+    conaffinity,
+    geom_body,
+    body_contype,
+    body_conaffinity,
+    data_qpos,
+    ncon,
+    contacts,
+):  # pragma: no cover (compiled)
+    masked = collidable.shape[0] > 0
+    for i in range(len(frames)):
+        t = frames[i]
+        data_qpos[:] = qpos[t]
+        _mj_call("mj_kinematics", model_address, data_address)
+        if masked:
+            body_contype[:] = 0
+            body_conaffinity[:] = 0
+            for g in range(len(contype)):
+                contype[g] = own_contype[g] if collidable[t, g] else 0
+                conaffinity[g] = own_conaffinity[g] if collidable[t, g] else 0
+                body_contype[geom_body[g]] |= contype[g]
+                body_conaffinity[geom_body[g]] |= conaffinity[g]
+        _mj_call("mj_collision", model_address, data_address)
+        contacts[t] = ncon[0]
+
+
+def contact_counts(
+    model, data, qpos: np.ndarray, frames: np.ndarray, collidable: np.ndarray | None = None
+) -> np.ndarray:
+    """``(T,)`` MuJoCo's contact count (``ncon`` after ``mj_kinematics`` and ``mj_collision``) of
+    each frame ``qpos[t]`` ``(T, nq)`` for ``t`` in ``frames``; zero on the other frames.
+
+    With ``collidable`` ``(T, ngeom)`` bool, frame ``t`` collides with ``contype``/``conaffinity``
+    kept on the geoms ``collidable[t]`` alone (zero on the rest); ``model``'s own bits are restored
+    after. ``data`` holds the last frame's kinematics and contacts after.
+    """
+    num_frames = len(qpos)
+    qpos = np.ascontiguousarray(qpos, dtype=np.float64)
+    if qpos.shape != (num_frames, model.nq):
+        raise ValueError(f"qpos must be (T, {model.nq}), got {qpos.shape}")
+    frames = np.asarray(frames, dtype=np.int64)
+    if frames.size and (frames.min() < 0 or frames.max() >= num_frames):
+        raise ValueError(f"frames must lie in [0, {num_frames}), got {frames.min()}..{frames.max()}")
+    if collidable is None:
+        collidable = np.zeros((0, model.ngeom), np.bool_)
+    elif collidable.shape != (num_frames, model.ngeom):
+        raise ValueError(f"collidable must be ({num_frames}, {model.ngeom}), got {collidable.shape}")
+    contacts = np.zeros(num_frames, dtype=np.int64)
+    if not frames.size:
+        return contacts
+    _load_mujoco_library()
+    bits = (model.geom_contype, model.geom_conaffinity, model.body_contype, model.body_conaffinity)
+    own_bits = [array.copy() for array in bits]
+    try:
+        _contact_counts(
+            model._address, data._address, qpos, frames, np.ascontiguousarray(collidable, np.bool_), *own_bits[:2],
+            *bits[:2], model.geom_bodyid, *bits[2:], data.qpos, _ncon_view(data), contacts,
+        )  # fmt: skip
+    finally:
+        for array, own in zip(bits, own_bits, strict=True):
+            array[:] = own
+    return contacts
+
+
+def _ncon_view(data) -> np.ndarray:
+    """A ``(1,)`` int32 array on ``data``'s ``ncon``, which the bindings expose as a Python int only;
+    ``data`` must outlive the view.
+
+    ``mjData`` declares ``ncon`` after the diagnostics that follow ``solver_fwdinv`` and before
+    ``energy``, both of which the bindings expose as arrays on the struct: between the two, the
+    one int32 that takes two values written through the bindings is ``ncon`` (restored after)."""
+    start = data.solver_fwdinv.ctypes.data + data.solver_fwdinv.nbytes
+    span = data.energy.ctypes.data - start
+    own = data.ncon
+    candidates = None
+    try:
+        for probe in (0x2B5C1D3E, 0x1E4A6F27):
+            data.ncon = probe
+            words = np.frombuffer(ctypes.string_at(start, span), np.int32)
+            found = set(np.flatnonzero(words == probe).tolist())
+            candidates = found if candidates is None else candidates & found
+    finally:
+        data.ncon = own
+    if start % 4 or span <= 0 or len(candidates) != 1:
+        import mujoco
+
+        raise RuntimeError(f"cannot locate mjData.ncon in mujoco {mujoco.__version__}'s data layout")
+    return np.ctypeslib.as_array((ctypes.c_int32 * 1).from_address(start + 4 * candidates.pop()))
