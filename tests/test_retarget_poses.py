@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 
 from crossbfm.datasets.bvh import load_bvh
-from crossbfm.retarget.poses import bounding_volume_marks_off, clip_poses
+from crossbfm.retarget import poses as post_ik
+from crossbfm.retarget.poses import bounding_volume_marks_off, clip_poses, measure_frames
 from crossbfm.retarget.retargeter import finite_difference_qvel, retarget_clip
-from crossbfm.retarget.slip import robot_foot_slip_m_s
+from crossbfm.retarget.slip import FootTrack, robot_foot_slip_m_s
 from crossbfm.robots import compile_robot
 
 
@@ -69,6 +70,27 @@ def test_post_ik_pass_matches_the_per_frame_computation(getting_up):
         robot.collision, reference["geom_xpos"], reference["geom_xmat"], reference["body_xpos"], feet, on_floor, human.dt_s
     )
     assert result.timings_s["post_ik_cpu_s"] > 0
+
+
+@pytest.mark.parametrize("block_frames", [7, 79, 256])
+def test_measures_block_by_block_are_the_measures_of_the_whole_clips_poses(getting_up, monkeypatch, block_frames):
+    """80 frames in blocks of 7 (the last of 3 frames), of 79 (the last of one) and in one block."""
+    robot, _, result = getting_up
+    qpos = result.motion.qpos
+    monkeypatch.setattr(post_ik, "BLOCK_FRAMES", block_frames)
+    present = robot.key_present
+    feet = [int(b) for b in robot.key_body_ids[[1, 5]]]
+    measured = measure_frames(robot, qpos, robot.key_body_ids[present], robot.key_offsets_m[present], feet)
+    poses = clip_poses(robot, qpos)
+    assert poses.self_contacts.sum() > 0
+    np.testing.assert_array_equal(measured.self_contacts, poses.self_contacts)
+    assert measured.points_w.tobytes() == poses.points_w(robot.key_body_ids[present], robot.key_offsets_m[present]).tobytes()
+    assert measured.lowest_z_m.tobytes() == robot.collision.lowest_point_z(poses.geom_xpos, poses.geom_xmat).tobytes()
+    assert len(measured.feet) == 2
+    for body, foot in zip(feet, measured.feet, strict=True):
+        whole = FootTrack.of(robot.collision, poses.geom_xpos, poses.geom_xmat, poses.body_xpos, body)
+        for name in ("origin_xy_m", "lowest_now_w", "lowest_later_w"):
+            assert getattr(foot, name).tobytes() == getattr(whole, name).tobytes(), name
 
 
 def test_viewer_marks_are_restored_and_change_no_contact(getting_up):

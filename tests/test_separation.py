@@ -150,6 +150,22 @@ def test_the_screen_proves_most_frames_of_a_real_walk(lafan_dir: Path):
     assert free.mean() >= 0.9
 
 
+def test_a_clip_screened_block_by_block_gives_the_whole_clips_answer():
+    robot = compile_robot("g1")
+    qpos = smooth_random_motion(robot, 300, seed=7)
+    poses = clip_poses(robot, qpos, self_contacts=False)
+    screen = robot.separation
+    whole = screen.unproven_geoms(poses.geom_xpos, poses.geom_xmat)
+    assert whole.any(axis=1).mean() > 0.1 and not whole.all(), "frames proven and frames left to MuJoCo"
+    state = screen.start()
+    blocks = [screen.unproven_geoms(poses.geom_xpos[a : a + 37], poses.geom_xmat[a : a + 37], state) for a in range(0, 300, 37)]
+    np.testing.assert_array_equal(np.concatenate(blocks), whole)
+    assert state.frames_seen[0] == 300
+    # what the state carries matters: screened without it, the second half's answer differs
+    fresh = screen.unproven_geoms(poses.geom_xpos[150:], poses.geom_xmat[150:])
+    assert not np.array_equal(fresh, whole[150:])
+
+
 GAP_XML = """
 <mujoco>
   <asset>

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from crossbfm.retarget.slip import FootTrack, has_collision_geometry
 from crossbfm.robots.model import RobotModel
 
 
@@ -86,20 +87,95 @@ def clip_poses(robot: RobotModel, qpos: np.ndarray, *, self_contacts: bool = Tru
     """Kinematics of ``qpos`` ``(T, nq)`` and, if ``self_contacts``, MuJoCo's contact count per frame."""
     import mujoco
 
-    from crossbfm.robots.mujoco_frames import contact_counts, kinematics_frames  # imports numba: only where it is used
+    from crossbfm.robots.mujoco_frames import kinematics_frames  # imports numba: only where it is used
 
-    model = robot.model
-    data = mujoco.MjData(model)
-    poses = kinematics_frames(model, data, qpos, ("xpos", "xmat", "geom_xpos", "geom_xmat"))
-    body_xpos, body_xmat, geom_xpos, geom_xmat = poses.values()
-    if not self_contacts:
-        return ClipPoses(body_xpos, body_xmat, geom_xpos, geom_xmat, None)
-    screen = robot.separation
-    if screen is None:
-        with bounding_volume_marks_off(model):
-            contacts = contact_counts(model, data, qpos, np.arange(len(qpos)))
-    else:
-        unproven = screen.unproven_geoms(geom_xpos, geom_xmat)
-        with own_collision_model(robot) as partial, bounding_volume_marks_off(partial):
-            contacts = contact_counts(partial, data, qpos, np.flatnonzero(unproven.any(axis=1)), unproven)
+    data = mujoco.MjData(robot.model)
+    body_xpos, body_xmat, geom_xpos, geom_xmat = kinematics_frames(robot.model, data, qpos, POSE_FIELDS).values()
+    contacts = None
+    if self_contacts:
+        screen = robot.separation
+        unproven = screen.unproven_geoms(geom_xpos, geom_xmat) if screen is not None else None
+        contacts = self_contact_counts(robot, data, qpos, unproven)
     return ClipPoses(body_xpos, body_xmat, geom_xpos, geom_xmat, contacts)
+
+
+POSE_FIELDS = ("xpos", "xmat", "geom_xpos", "geom_xmat")
+"""The ``MjData`` fields of :class:`ClipPoses`, in its order."""
+
+BLOCK_FRAMES = 256
+"""Frames per block of :func:`measure_frames`."""
+
+
+@dataclass(frozen=True)
+class FrameMeasures:
+    """What the retargeter's metrics read of every frame of a motion (world frame, before any ground shift).
+
+    Attributes:
+        points_w: ``(T, K, 3)`` the points asked for.
+        lowest_z_m: ``(T,)`` lowest collision point (:meth:`CollisionGeometry.lowest_point_z`).
+        self_contacts: ``(T,)`` MuJoCo's contact count per frame.
+        feet: one :class:`FootTrack` per foot with collision geometry, in the order asked.
+    """
+
+    points_w: np.ndarray
+    lowest_z_m: np.ndarray
+    self_contacts: np.ndarray
+    feet: list[FootTrack]
+
+
+def measure_frames(
+    robot: RobotModel, qpos: np.ndarray, point_bodies: np.ndarray, point_offsets_m: np.ndarray, feet: list[int]
+) -> FrameMeasures:
+    """What the metrics read of motion ``qpos`` ``(T, nq)``: points ``point_offsets_m`` ``(K, 3)``
+    fixed in bodies ``point_bodies``, lowest points, self-contacts and the tracks of foot bodies
+    ``feet``. The same numbers as the measures on :func:`clip_poses`' arrays, computed block by
+    block (:data:`BLOCK_FRAMES`): the poses of a block (G1: 2.5 MB) are read by every measure
+    while they are in the core's cache, and their memory is reused from block to block, where
+    a whole clip's poses (G1, a 4,918-frame walk: 48 MB) are new memory the kernel has to map
+    and clear, then write out and read back for each measure."""
+    import mujoco
+
+    from crossbfm.robots.mujoco_frames import kinematics_frames  # imports numba: only where it is used
+
+    model, geometry, screen = robot.model, robot.collision, robot.separation
+    data = mujoco.MjData(model)
+    num_frames = len(qpos)
+    points_w = np.empty((num_frames, len(point_bodies), 3))
+    lowest_z = np.empty(num_frames)
+    unproven = np.empty((num_frames, model.ngeom), np.bool_) if screen is not None else None
+    state = screen.start() if screen is not None else None
+    feet = [body for body in feet if has_collision_geometry(geometry, body)]
+    origin_xy = np.empty((len(feet), num_frames, 2))
+    lowest_now = np.empty((len(feet), num_frames, 3))
+    lowest_later = np.empty((len(feet), max(num_frames - 1, 0), 3))
+    for start in range(0, num_frames, BLOCK_FRAMES):
+        stop = min(start + BLOCK_FRAMES, num_frames)
+        ahead = min(stop + 1, num_frames)  # and the next block's first frame: the feet's points one frame later
+        block = ClipPoses(*kinematics_frames(model, data, qpos[start:ahead], POSE_FIELDS).values(), None)
+        count = stop - start
+        geom_xpos, geom_xmat = block.geom_xpos[:count], block.geom_xmat[:count]
+        if screen is not None:
+            unproven[start:stop] = screen.unproven_geoms(geom_xpos, geom_xmat, state)
+        lowest_z[start:stop] = geometry.lowest_point_z(geom_xpos, geom_xmat)
+        points_w[start:stop] = block.points_w(point_bodies, point_offsets_m)[:count]
+        for i, body in enumerate(feet):
+            foot = FootTrack.of(geometry, block.geom_xpos, block.geom_xmat, block.body_xpos, body)
+            origin_xy[i, start:stop] = foot.origin_xy_m[:count]
+            lowest_now[i, start:stop] = foot.lowest_now_w[:count]
+            lowest_later[i, start : ahead - 1] = foot.lowest_later_w
+    contacts = self_contact_counts(robot, data, qpos, unproven)
+    tracks = [FootTrack(*arrays) for arrays in zip(origin_xy, lowest_now, lowest_later, strict=True)]
+    return FrameMeasures(points_w, lowest_z, contacts, tracks)
+
+
+def self_contact_counts(robot: RobotModel, data, qpos: np.ndarray, unproven: np.ndarray | None) -> np.ndarray:
+    """``(T,)`` MuJoCo's contact count of each frame of ``qpos``: ``mj_collision`` on the frames with
+    geoms the separation screen left ``unproven`` ``(T, ngeom)``, those geoms alone colliding there
+    (without a screen, ``None``: on every frame, every geom)."""
+    from crossbfm.robots.mujoco_frames import contact_counts
+
+    if unproven is None:
+        with bounding_volume_marks_off(robot.model):
+            return contact_counts(robot.model, data, qpos, np.arange(len(qpos)))
+    with own_collision_model(robot) as partial, bounding_volume_marks_off(partial):
+        return contact_counts(partial, data, qpos, np.flatnonzero(unproven.any(axis=1)), unproven)

@@ -15,9 +15,9 @@ from crossbfm.errors import CrossBFMError, InputError
 from crossbfm.retarget.base import IKBackend, IKSettings
 from crossbfm.retarget.ground import GroundSettings, analyse_human_ground, ground_heights_m
 from crossbfm.retarget.metrics import quality_metrics
-from crossbfm.retarget.poses import clip_poses
+from crossbfm.retarget.poses import measure_frames
 from crossbfm.retarget.requirements import check_retargetable
-from crossbfm.retarget.slip import human_toe_slip_m_s, robot_foot_slip_m_s
+from crossbfm.retarget.slip import foot_slip_m_s, human_toe_slip_m_s
 from crossbfm.retarget.targets import KEY_BODY_HUMAN, TargetSettings, build_ik_targets
 from crossbfm.robots.model import RobotModel
 from crossbfm.rotations import quat_difference_rotvec
@@ -139,11 +139,12 @@ def retarget_clip(
         _return_backend(pool_key, solver)
 
     post_cpu_started = time.process_time()
-    poses = clip_poses(robot, qpos)
     present = robot.key_present
+    feet = [int(b) for b in robot.key_body_ids[[1, 5]] if b >= 0]
+    measured = measure_frames(robot, qpos, robot.key_body_ids[present], robot.key_offsets_m[present], feet)
     key_pos = np.full((num_frames, 8, 3), np.nan)
-    key_pos[:, present] = poses.points_w(robot.key_body_ids[present], robot.key_offsets_m[present])
-    lowest_before = robot.collision.lowest_point_z(poses.geom_xpos, poses.geom_xmat)
+    key_pos[:, present] = measured.points_w
+    lowest_before = measured.lowest_z_m
     shift = ground_heights_m(human_ground, targets.scales.leg, ground) - lowest_before
     key_target = targets.scaled_joint_pos_w[:, [human.skeleton.index(n) for n in KEY_BODY_HUMAN]]
     metrics = quality_metrics(
@@ -155,15 +156,12 @@ def retarget_clip(
         joint_limited=robot.joint_limited,
         lowest_z_m=lowest_before + shift,
         human_foot_contact=human_ground.foot_contact,
-        self_contacts=poses.self_contacts,
+        self_contacts=measured.self_contacts,
         iterations=iterations,
         ground_shift_m=shift,
         dt_s=human.dt_s,
     )
-    feet = [int(b) for b in robot.key_body_ids[[1, 5]] if b >= 0]
-    slip = (
-        robot_foot_slip_m_s(robot.collision, poses.geom_xpos, poses.geom_xmat, poses.body_xpos, feet, shift, human.dt_s) if feet else {}
-    )
+    slip = foot_slip_m_s(measured.feet, shift, human.dt_s) if feet else {}
     toes = [human.skeleton.index("LeftToe"), human.skeleton.index("RightToe")]
     leg = targets.scales.leg
     slip["human_toe_slip_m_s"] = human_toe_slip_m_s(leg * human.joint_pos_w[:, toes], leg * human_ground.floor_z_m, human.dt_s)

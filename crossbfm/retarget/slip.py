@@ -18,6 +18,7 @@ Each figure is the mean over the qualifying (foot, frame) pairs of both feet; 0 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -102,6 +103,27 @@ def _mean_speed(step_xy_m: list[np.ndarray], keep: list[np.ndarray], dt_s: float
     return float(speeds.mean()) if speeds.size else 0.0
 
 
+@dataclass(frozen=True)
+class FootTrack:
+    """What the slip figures read of one foot over a clip (world frame, before any ground shift).
+
+    Attributes:
+        origin_xy_m: ``(T, 2)`` the foot body's origin.
+        lowest_now_w: ``(T, 3)`` its lowest collision point on each frame.
+        lowest_later_w: ``(T - 1, 3)`` the same material point one frame later.
+    """
+
+    origin_xy_m: np.ndarray
+    lowest_now_w: np.ndarray
+    lowest_later_w: np.ndarray
+
+    @classmethod
+    def of(cls, geometry: CollisionGeometry, geom_xpos: np.ndarray, geom_xmat: np.ndarray, body_xpos: np.ndarray, body: int) -> FootTrack:
+        """Foot ``body``'s track from per-frame poses (``(T, ngeom, 3)``, ``(T, ngeom, 9)``, ``(T, nbody, 3)``)."""
+        now, later = lowest_material_points_w(geometry, geom_xpos, geom_xmat, body)
+        return cls(body_xpos[:, body, :2], now, later)
+
+
 def robot_foot_slip_m_s(
     geometry: CollisionGeometry,
     geom_xpos: np.ndarray,
@@ -117,17 +139,21 @@ def robot_foot_slip_m_s(
     Args:
         geom_xpos / geom_xmat: ``(T, ngeom, 3)`` / ``(T, ngeom, 9)`` before the ground shift.
         body_xpos: ``(T, nbody, 3)`` body origins before the ground shift.
-        foot_bodies: body ids of the feet.
+        foot_bodies: body ids of the feet; those without collision geoms cannot touch the floor.
         ground_shift_m: ``(T,)`` vertical shift that puts the motion on the floor (z = 0).
     """
+    feet = [FootTrack.of(geometry, geom_xpos, geom_xmat, body_xpos, body) for body in foot_bodies if has_collision_geometry(geometry, body)]
+    return foot_slip_m_s(feet, ground_shift_m, dt_s, near_floor_m)
+
+
+def foot_slip_m_s(feet: list[FootTrack], ground_shift_m: np.ndarray, dt_s: float, near_floor_m: float = NEAR_FLOOR_M) -> dict[str, float]:
+    """Body-origin (a) and contact-point (b) slip [m/s] of the feet's tracks, with the motion
+    shifted up by ``ground_shift_m`` ``(T,)`` to stand on the floor (z = 0)."""
     origin_steps, origin_keep, point_steps, point_keep = [], [], [], []
-    for body in foot_bodies:
-        if not has_collision_geometry(geometry, body):
-            continue  # a foot without collision geoms cannot touch the floor
-        now, later = lowest_material_points_w(geometry, geom_xpos, geom_xmat, body)
-        low_now = now[:, 2] + ground_shift_m
-        near = low_now <= near_floor_m
-        origin_steps.append(np.diff(body_xpos[:, body, :2], axis=0))
+    for foot in feet:
+        now, later = foot.lowest_now_w, foot.lowest_later_w
+        near = now[:, 2] + ground_shift_m <= near_floor_m
+        origin_steps.append(np.diff(foot.origin_xy_m, axis=0))
         origin_keep.append(near[:-1] & near[1:])
         point_steps.append(later[:, :2] - now[:-1, :2])
         point_keep.append(near[:-1] & (later[:, 2] + ground_shift_m[1:] <= near_floor_m))

@@ -40,7 +40,7 @@ bitmasks) nothing is proven.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numba
 import numpy as np
@@ -166,11 +166,14 @@ class SeparationScreen:
             travel_frame_geom=int(min(geoms, key=lambda g: (model.geom_bodyid[g] == 0, model.geom_bodyid[g], g), default=0)),
         )
 
-    def unproven_geoms(self, geom_xpos: np.ndarray, geom_xmat: np.ndarray) -> np.ndarray:
+    def unproven_geoms(self, geom_xpos: np.ndarray, geom_xmat: np.ndarray, state: ScreenState | None = None) -> np.ndarray:
         """``(T, ngeom)`` bool: per frame, the geoms of the pairs the screen could not prove apart
         (a frame with none has no contact), from MuJoCo's world geom poses of every frame in order,
         ``geom_xpos`` ``(T, ngeom, 3)`` and ``geom_xmat`` ``(T, ngeom, 9)``. Every collidable geom
-        while a contact-filter callback is installed: it replaces MuJoCo's bitmask filter."""
+        while a contact-filter callback is installed: it replaces MuJoCo's bitmask filter.
+
+        With ``state`` (from :meth:`start`, updated in place), the frames continue the ones it has
+        seen: a clip screened block by block gives the same answer as in one call."""
         import mujoco
 
         num_frames = len(geom_xpos)
@@ -178,16 +181,56 @@ class SeparationScreen:
             unproven = np.zeros((num_frames, len(self.kind)), np.bool_)
             unproven[:, self.geoms] = True
             return unproven
-        axis_local = np.zeros((len(self.pairs), 3))
-        warm = self.vert_start[self.pairs].copy()
+        state = state or self.start()
         return _unproven_geoms(
             np.ascontiguousarray(geom_xpos, np.float64),
             np.ascontiguousarray(geom_xmat, np.float64).reshape(num_frames, -1, 3, 3),
             self.pairs, self.threshold_m, self.sphere_bound_m, self.kind, self.size, self.box_centre, self.box_half,
-            self.vert_start, self.vert_count, self.verts, self.neighbour_start, self.neighbours, axis_local, warm,
-            np.zeros(len(self.pairs)), np.zeros(len(self.pairs), np.int64), GJK_STEPS, RETRY_STEPS, self.rbound_m, self.geoms,
-            self.travel_frame_geom,
+            self.vert_start, self.vert_count, self.verts, self.neighbour_start, self.neighbours, GJK_STEPS, RETRY_STEPS,
+            self.rbound_m, self.geoms, self.travel_frame_geom, *(getattr(state, f.name) for f in fields(state)),
         )  # fmt: skip
+
+    def start(self) -> ScreenState:
+        """The screen's state before a clip's first frame."""
+        num_pairs, num_geoms = len(self.pairs), len(self.kind)
+        return ScreenState(
+            axis_local=np.zeros((num_pairs, 3)),
+            warm=self.vert_start[self.pairs].copy(),
+            support_a=np.zeros(num_pairs),
+            failures=np.zeros(num_pairs, np.int64),
+            travel_m=np.zeros(num_geoms),
+            proven_base_m=np.full(num_pairs, -np.inf),
+            last_pos=np.zeros((num_geoms, 3)),
+            last_rot=np.zeros((num_geoms, 3, 3)),
+            frames_seen=np.zeros(1, np.int64),
+        )
+
+
+@dataclass(frozen=True)
+class ScreenState:
+    """What the screen carries from frame to frame (arrays updated in place).
+
+    Attributes:
+        axis_local: ``(P, 3)`` each pair's last separating axis in its first geom's frame (zero: none).
+        warm: ``(P, 2)`` hull vertex each geom's support climb starts from.
+        support_a: ``(P,)`` the first geom's support along the kept axis [m].
+        failures: ``(P,)`` frames in a row the pair was not proven apart.
+        travel_m: ``(ngeom,)`` each geom's travel bound since the first frame [m].
+        proven_base_m: ``(P,)`` last proven gap plus both geoms' travel then [m].
+        last_pos, last_rot: ``(ngeom, 3)``, ``(ngeom, 3, 3)`` the last frame's geom poses in the
+            travel frame geom's frame.
+        frames_seen: ``(1,)`` frames screened so far.
+    """
+
+    axis_local: np.ndarray
+    warm: np.ndarray
+    support_a: np.ndarray
+    failures: np.ndarray
+    travel_m: np.ndarray
+    proven_base_m: np.ndarray
+    last_pos: np.ndarray
+    last_rot: np.ndarray
+    frames_seen: np.ndarray
 
 
 def collidable_pairs(model) -> np.ndarray:
@@ -315,21 +358,17 @@ def _rotate_back(geom_xmat, t, geom, x, y, z):
 @numba.njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
 def _unproven_geoms(
     geom_xpos, geom_xmat, pairs, threshold, sphere_bound, kind, size, box_centre, box_half, vert_start, vert_count,
-    verts, neighbour_start, neighbours, axis_local, warm, support_a, failures, max_steps, retry_steps, rbound, geoms,
-    frame_geom,
+    verts, neighbour_start, neighbours, max_steps, retry_steps, rbound, geoms, frame_geom, axis_local, warm, support_a,
+    failures, travel, proven_base, last_pos, last_rot, frames_seen,
 ):
     """The screen over frames in order (see the module notes): ``(T, ngeom)`` bool, the geoms of the
-    pairs it could not prove apart. The per-pair state arrays (``axis_local``, ``warm``,
-    ``support_a``: the first geom's support along the axis, ``failures``) carry from frame to frame."""
+    pairs it could not prove apart. The state arrays (:class:`ScreenState`) carry from frame to frame."""
     num_frames = geom_xpos.shape[0]
     unproven = np.zeros((num_frames, geom_xpos.shape[1]), np.bool_)
     simplex = np.empty((4, 3))
-    travel = np.zeros(geom_xpos.shape[1])  # each geom's travel bound since the first frame [m]
-    proven_base = np.full(pairs.shape[0], -np.inf)  # last proven gap plus both geoms' travel then [m]
-    last_pos = np.zeros((geom_xpos.shape[1], 3))
-    last_rot = np.zeros((geom_xpos.shape[1], 3, 3))
     r = frame_geom
     for t in range(num_frames):
+        moving = frames_seen[0] + t > 0
         for g in geoms:
             # pose in the frame geom's frame: R_r^T (p - p_r), R_r^T R
             px = geom_xpos[t, g, 0] - geom_xpos[t, r, 0]
@@ -338,12 +377,12 @@ def _unproven_geoms(
             qx, qy, qz = _rotate_back(geom_xmat, t, r, px, py, pz)
             moved = 0.0
             turned = 0.0
-            if t > 0:
+            if moving:
                 moved = (qx - last_pos[g, 0]) ** 2 + (qy - last_pos[g, 1]) ** 2 + (qz - last_pos[g, 2]) ** 2
             last_pos[g, 0], last_pos[g, 1], last_pos[g, 2] = qx, qy, qz
             for j in range(3):
                 cx, cy, cz = _rotate_back(geom_xmat, t, r, geom_xmat[t, g, 0, j], geom_xmat[t, g, 1, j], geom_xmat[t, g, 2, j])
-                if t > 0:
+                if moving:
                     turned += (cx - last_rot[g, 0, j]) ** 2 + (cy - last_rot[g, 1, j]) ** 2 + (cz - last_rot[g, 2, j]) ** 2
                 last_rot[g, 0, j], last_rot[g, 1, j], last_rot[g, 2, j] = cx, cy, cz
             travel[g] += np.sqrt(moved) + rbound[g] * np.sqrt(turned)
@@ -416,6 +455,7 @@ def _unproven_geoms(
             if not kept:
                 axis_local[p, 0], axis_local[p, 1], axis_local[p, 2] = _rotate_back(geom_xmat, t, a, ux, uy, uz)
                 support_a[p] = ux * (ax - geom_xpos[t, a, 0]) + uy * (ay - geom_xpos[t, a, 1]) + uz * (az - geom_xpos[t, a, 2])
+    frames_seen[0] += num_frames
     return unproven
 
 
