@@ -1,8 +1,9 @@
 """The post-IK pass: body and geom poses of every frame of a retargeted clip, and its self-contacts.
 
-One ``mj_kinematics`` per frame, each pose array copied into a ``(T, ...)`` array, in one
-compiled loop (:func:`crossbfm.robots.mujoco_frames.kinematics_frames`); everything the metrics
-read afterwards (key bodies, lowest points, slip) is numpy over all frames.
+One ``mj_kinematics`` per frame, each pose array copied out, in one compiled loop
+(:func:`crossbfm.robots.mujoco_frames.kinematics_frames`). The retargeter's measures (key bodies,
+lowest points, self-contacts, the feet's tracks for slip) take the poses block by block
+(:func:`measure_frames`); :func:`clip_poses` gives a whole clip's poses.
 
 Self-contacts are MuJoCo's ``ncon`` after ``mj_collision``. The robot's separating-plane screen
 (:mod:`crossbfm.robots.separation`) first proves geom pairs apart from the poses of all frames
@@ -129,10 +130,10 @@ def measure_frames(
     """What the metrics read of motion ``qpos`` ``(T, nq)``: points ``point_offsets_m`` ``(K, 3)``
     fixed in bodies ``point_bodies``, lowest points, self-contacts and the tracks of foot bodies
     ``feet``. The same numbers as the measures on :func:`clip_poses`' arrays, computed block by
-    block (:data:`BLOCK_FRAMES`): the poses of a block (G1: 2.5 MB) are read by every measure
-    while they are in the core's cache, and their memory is reused from block to block, where
-    a whole clip's poses (G1, a 4,918-frame walk: 48 MB) are new memory the kernel has to map
-    and clear, then write out and read back for each measure."""
+    block (:data:`BLOCK_FRAMES`), so the poses are never held for the whole clip: on a 4,918-frame
+    G1 walk the pass peaks at 7 MB of arrays against 53 MB (``tracemalloc``), and the clips a
+    worker retargets do not each map and clear fresh pages for them. In a warm process it is
+    as fast as one block (G1 walk 14.3 against 13.2-14.7 µs a frame, best and medians of 9)."""
     import mujoco
 
     from crossbfm.robots.mujoco_frames import kinematics_frames  # imports numba: only where it is used

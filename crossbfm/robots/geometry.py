@@ -102,18 +102,20 @@ class CollisionGeometry:
             geom_xmat: ``(T, ngeom, 9)`` geom rotations (``data.geom_xmat`` per frame).
         """
         used = np.ones(len(self.geom_ids), np.bool_) if bodies is None else np.isin(self.geom_body, bodies)
-        return _lowest_point_z(
+        lowest = np.empty(len(geom_xpos))
+        _lowest_point_z(
             np.ascontiguousarray(geom_xpos, np.float64), np.ascontiguousarray(geom_xmat, np.float64), self.geom_ids,
             used, self._kinds, self._sizes, self._vert_start, self._verts, self._probe_start, self._probes, self._reach_m,
+            lowest,
         )  # fmt: skip
+        return lowest
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, _nrt=False)  # no reference counting: see crossbfm.robots.separation
 def _lowest_point_z(
-    geom_xpos, geom_xmat, geom_ids, used, kinds, sizes, vert_start, verts, probe_start, probes, reach
+    geom_xpos, geom_xmat, geom_ids, used, kinds, sizes, vert_start, verts, probe_start, probes, reach, lowest
 ):  # pragma: no cover (compiled)
     num_frames = geom_xpos.shape[0]
-    lowest = np.full(num_frames, np.inf)
     for t in range(num_frames):
         low_t = np.inf
         for k in range(len(geom_ids)):  # the primitives' exact lowest points
@@ -150,10 +152,9 @@ def _lowest_point_z(
                     _lowest_vertex_z(geom_xpos, geom_xmat, t, geom_ids[k], verts, vert_start[k], vert_start[k + 1]),
                 )
         lowest[t] = low_t
-    return lowest
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", _nrt=False)
 def _lowest_vertex_z(geom_xpos, geom_xmat, t, g, verts, start, stop):  # pragma: no cover (compiled)
     """Least world z over the rows ``start:stop`` of ``verts`` (geom ``g``'s frame) in frame ``t``."""
     r0, r1, r2 = geom_xmat[t, g, 6], geom_xmat[t, g, 7], geom_xmat[t, g, 8]

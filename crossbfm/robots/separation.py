@@ -64,6 +64,11 @@ come apart soon finds an axis."""
 
 _FULL_SEARCH_EVERY = 8
 
+# The compiled functions run without numba's reference counting (``_nrt=False``, so they allocate
+# nothing): with it, every array handed to an inlined support function was counted up and down
+# with atomic instructions, 13 % of the screen's time on G1 (``perf``); without, the screen is
+# 1.15-1.2x faster on G1 clips and 1.3-1.8x on T1.
+#
 # Rounding changes the gaps, kept supports and travel sums by ~1e-16 m a step (~1e-12 m over ten
 # thousand frames) against the 1e-5 m tolerance, so sums may be reassociated
 # and multiply-adds fused; no finite-math flags, and a 0/0 gives NaN (numpy's error model), which
@@ -182,13 +187,16 @@ class SeparationScreen:
             unproven[:, self.geoms] = True
             return unproven
         state = state or self.start()
-        return _unproven_geoms(
+        unproven = np.zeros((num_frames, len(self.kind)), np.bool_)
+        _unproven_geoms(
             np.ascontiguousarray(geom_xpos, np.float64),
             np.ascontiguousarray(geom_xmat, np.float64).reshape(num_frames, -1, 3, 3),
             self.pairs, self.threshold_m, self.sphere_bound_m, self.kind, self.size, self.box_centre, self.box_half,
             self.vert_start, self.vert_count, self.verts, self.neighbour_start, self.neighbours, GJK_STEPS, RETRY_STEPS,
-            self.rbound_m, self.geoms, self.travel_frame_geom, *(getattr(state, f.name) for f in fields(state)),
+            self.rbound_m, self.geoms, self.travel_frame_geom, *(getattr(state, f.name) for f in fields(state)), unproven,
+            np.empty((4, 3)),
         )  # fmt: skip
+        return unproven
 
     def start(self) -> ScreenState:
         """The screen's state before a clip's first frame."""
@@ -277,7 +285,7 @@ def _mesh_hull(model, mesh: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return vert[global_id], ends - edge_adr, edges[edges >= 0]
 
 
-@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy")
+@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy", _nrt=False)
 def _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, wx, wy, wz, warm):
     """Support point (geom frame) of ``geom`` in direction ``w`` (geom frame, unit) and the vertex it
     ends on (meshes; ``warm`` otherwise). Hull meshes hill-climb from vertex ``warm``."""
@@ -322,7 +330,7 @@ def _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, n
     return verts[best, 0], verts[best, 1], verts[best, 2], best
 
 
-@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy")
+@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy", _nrt=False)
 def _world_support(
     geom_xpos, geom_xmat, t, geom, ux, uy, uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm
 ):
@@ -333,7 +341,7 @@ def _world_support(
     return geom_xpos[t, geom, 0] + x, geom_xpos[t, geom, 1] + y, geom_xpos[t, geom, 2] + z, vertex
 
 
-@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy")
+@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy", _nrt=False)
 def _rotate(geom_xmat, t, geom, x, y, z):
     """``xmat @ (x, y, z)``: a geom-frame vector in world coordinates."""
     rot = geom_xmat
@@ -344,7 +352,7 @@ def _rotate(geom_xmat, t, geom, x, y, z):
     )
 
 
-@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy")
+@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy", _nrt=False)
 def _rotate_back(geom_xmat, t, geom, x, y, z):
     """``xmat.T @ (x, y, z)``: a world vector in the geom's frame."""
     rot = geom_xmat
@@ -355,17 +363,16 @@ def _rotate_back(geom_xmat, t, geom, x, y, z):
     )
 
 
-@numba.njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
+@numba.njit(cache=True, fastmath=_FASTMATH, error_model="numpy", _nrt=False)
 def _unproven_geoms(
     geom_xpos, geom_xmat, pairs, threshold, sphere_bound, kind, size, box_centre, box_half, vert_start, vert_count,
     verts, neighbour_start, neighbours, max_steps, retry_steps, rbound, geoms, frame_geom, axis_local, warm, support_a,
-    failures, travel, proven_base, last_pos, last_rot, frames_seen,
+    failures, travel, proven_base, last_pos, last_rot, frames_seen, unproven, simplex,
 ):
-    """The screen over frames in order (see the module notes): ``(T, ngeom)`` bool, the geoms of the
-    pairs it could not prove apart. The state arrays (:class:`ScreenState`) carry from frame to frame."""
+    """The screen over frames in order (see the module notes): marks in ``unproven`` ``(T, ngeom)``
+    (all false before) the geoms of the pairs it could not prove apart. The state arrays
+    (:class:`ScreenState`) carry from frame to frame; ``simplex`` ``(4, 3)`` is scratch."""
     num_frames = geom_xpos.shape[0]
-    unproven = np.zeros((num_frames, geom_xpos.shape[1]), np.bool_)
-    simplex = np.empty((4, 3))
     r = frame_geom
     for t in range(num_frames):
         moving = frames_seen[0] + t > 0
@@ -456,10 +463,9 @@ def _unproven_geoms(
                 axis_local[p, 0], axis_local[p, 1], axis_local[p, 2] = _rotate_back(geom_xmat, t, a, ux, uy, uz)
                 support_a[p] = ux * (ax - geom_xpos[t, a, 0]) + uy * (ay - geom_xpos[t, a, 1]) + uz * (az - geom_xpos[t, a, 2])
     frames_seen[0] += num_frames
-    return unproven
 
 
-@numba.njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
+@numba.njit(cache=True, fastmath=_FASTMATH, error_model="numpy", _nrt=False)
 def _nearest_on_simplex(simplex, count):
     """Point of the simplex ``simplex[:count]`` (1-4 points) nearest the origin, and the number of
     points of the smallest face holding it, which are moved to the front of ``simplex``. The origin
@@ -507,7 +513,7 @@ _TETRAHEDRON_FACES = ((0, 1, 2, 3), (0, 1, 3, 2), (0, 2, 3, 1), (1, 2, 3, 0))
 """Each face of a tetrahedron's points 0-3, and the point opposite it."""
 
 
-@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy")
+@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy", _nrt=False)
 def _segment_nearest(simplex, i, j):
     """Point of segment ``simplex[i]``-``simplex[j]`` nearest the origin, the points of the face
     holding it (padded with the last) and their number."""
@@ -522,7 +528,7 @@ def _segment_nearest(simplex, i, j):
     return simplex[i, 0] + f * ex, simplex[i, 1] + f * ey, simplex[i, 2] + f * ez, i, j, j, 2
 
 
-@numba.njit(cache=True, fastmath=_FASTMATH, error_model="numpy")
+@numba.njit(cache=True, fastmath=_FASTMATH, error_model="numpy", _nrt=False)
 def _triangle_nearest(simplex, i, j, k):
     """Point of triangle ``simplex[i, j, k]`` nearest the origin, the points of the face holding it
     (a vertex, an edge or the triangle; padded with the last) and their number: the Voronoi
@@ -563,7 +569,7 @@ def _triangle_nearest(simplex, i, j, k):
     return ax + v * abx + w * acx, ay + v * aby + w * acy, az + v * abz + w * acz, i, j, k, 3
 
 
-@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy")
+@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy", _nrt=False)
 def _box_bottom(geom_xpos, geom_xmat, t, b, ux, uy, uz, box_centre, box_half):
     """Least ``u.x`` over geom ``b``'s bounding box (``geom_aabb``, in its frame) in frame ``t``, for world unit axis ``u``."""
     wx, wy, wz = _rotate_back(geom_xmat, t, b, ux, uy, uz)
