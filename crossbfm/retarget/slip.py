@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
 
 from crossbfm.robots.geometry import CollisionGeometry
@@ -36,25 +37,48 @@ def lowest_local_points(geometry: CollisionGeometry, k: int, row: np.ndarray) ->
     """``(T, 3)`` point of collision geom ``k`` (geom frame) with the least ``row @ point``: the lowest
     point when ``row`` ``(T, 3)`` holds the world z of each geom axis per frame (the extreme point
     along any direction ``-u`` given its geom-frame components); ``None`` for a plane."""
-    kind, size = geometry.types[k], geometry.sizes[k]
+    if geometry.types[k] not in _SUPPORTED:
+        return None
+    points = np.empty((len(row), 3))
+    start, stop = geometry._vert_start[k], geometry._vert_start[k + 1]
+    _lowest_local_points(geometry._kinds[k], geometry._sizes[k], geometry._verts, start, stop, np.ascontiguousarray(row, np.float64), points)
+    return points
+
+
+_SUPPORTED = (_SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _MESH)
+
+
+@numba.njit(cache=True, _nrt=False)  # no reference counting: see crossbfm.robots.separation
+def _lowest_local_points(kind, size, verts, start, stop, rows, points):  # pragma: no cover (compiled)
+    for t in range(rows.shape[0]):
+        points[t, 0], points[t, 1], points[t, 2] = _lowest_local_point(kind, size, verts, start, stop, rows[t, 0], rows[t, 1], rows[t, 2])
+
+
+@numba.njit(cache=True, inline="always", _nrt=False)
+def _lowest_local_point(kind, size, verts, start, stop, r0, r1, r2):  # pragma: no cover (compiled)
+    """The point of a geom of ``kind`` and ``size`` (mesh: extreme vertices ``verts[start:stop]``)
+    with the least ``r . point`` (geom frame); ``r`` = the world z of each geom axis."""
+    s0, s1, s2 = size[0], size[1], size[2]
     if kind == _SPHERE:
-        return -size[0] * row
+        return -s0 * r0, -s0 * r1, -s0 * r2
     if kind == _CAPSULE:
-        return -size[0] * row - size[1] * np.sign(row[:, 2:3]) * np.array([0.0, 0.0, 1.0])
+        return -s0 * r0, -s0 * r1, -s0 * r2 - s1 * np.sign(r2)
     if kind == _ELLIPSOID:
-        squared = size**2 * row
-        return -squared / np.sqrt(np.sum(size**2 * row**2, axis=-1, keepdims=True))
+        norm = np.sqrt((s0 * s0) * (r0 * r0) + (s1 * s1) * (r1 * r1) + (s2 * s2) * (r2 * r2))
+        return -((s0 * s0) * r0) / norm, -((s1 * s1) * r1) / norm, -((s2 * s2) * r2) / norm
     if kind == _CYLINDER:
-        radial = row * np.array([1.0, 1.0, 0.0])
-        norm = np.linalg.norm(radial, axis=-1, keepdims=True)
-        rim = -size[0] * np.divide(radial, norm, out=np.zeros_like(radial), where=norm > 1e-12)
-        return rim - size[1] * np.sign(row[:, 2:3]) * np.array([0.0, 0.0, 1.0])
+        radial = np.sqrt(r0 * r0 + r1 * r1)
+        if radial > 1e-12:
+            return -s0 * (r0 / radial), -s0 * (r1 / radial), -s1 * np.sign(r2)
+        return 0.0, 0.0, -s1 * np.sign(r2)
     if kind == _BOX:
-        return -np.sign(row) * size
-    if kind == _MESH:
-        vertices = geometry.hull_vertices[k]  # (3, V)
-        return vertices.T[np.argmin(row @ vertices, axis=-1)]
-    return None
+        return -np.sign(r0) * s0, -np.sign(r1) * s1, -np.sign(r2) * s2
+    best, least = start, np.inf  # mesh
+    for v in range(start, stop):
+        value = r0 * verts[v, 0] + r1 * verts[v, 1] + r2 * verts[v, 2]
+        if value < least:
+            best, least = v, value
+    return verts[best, 0], verts[best, 1], verts[best, 2]
 
 
 def has_collision_geometry(geometry: CollisionGeometry, body: int) -> bool:
@@ -74,28 +98,36 @@ def lowest_material_points_w(
         ``(T, 3)`` world position of the lowest point at ``t``, and ``(T - 1, 3)`` world position
         at ``t + 1`` of the point that was lowest at ``t``.
     """
-    num_frames = geom_xpos.shape[0]
-    best_z = np.full(num_frames, np.inf)
-    best_geom = np.zeros(num_frames, dtype=np.int64)
-    best_local = np.zeros((num_frames, 3))
-    for k, g in enumerate(geometry.geom_ids):
-        if geometry.geom_body[k] != body:
-            continue
-        rot = geom_xmat[:, g].reshape(-1, 3, 3)
-        local = lowest_local_points(geometry, k, rot[:, 2, :])
-        if local is None:
-            continue
-        z = geom_xpos[:, g, 2] + np.einsum("tj,tj->t", rot[:, 2, :], local)
-        lower = z < best_z
-        best_z[lower], best_geom[lower], best_local[lower] = z[lower], g, local[lower]
-    if not np.isfinite(best_z).all():
+    ks = np.array([k for k in range(len(geometry.geom_ids)) if geometry.geom_body[k] == body and geometry.types[k] in _SUPPORTED], np.int64)
+    if not ks.size:
         raise ValueError(f"body {body} has no collision geom with a lowest point (see has_collision_geometry)")
-    frames = np.arange(num_frames)
-    rot = geom_xmat[frames, best_geom].reshape(-1, 3, 3)
-    now = geom_xpos[frames, best_geom] + np.einsum("tij,tj->ti", rot, best_local)
-    rot_next = geom_xmat[frames[1:], best_geom[:-1]].reshape(-1, 3, 3)
-    later = geom_xpos[frames[1:], best_geom[:-1]] + np.einsum("tij,tj->ti", rot_next, best_local[:-1])
+    num_frames = len(geom_xpos)
+    now, later = np.empty((num_frames, 3)), np.empty((max(num_frames - 1, 0), 3))
+    _lowest_material_points(
+        np.ascontiguousarray(geom_xpos, np.float64), np.ascontiguousarray(geom_xmat, np.float64).reshape(num_frames, -1, 3, 3),
+        geometry.geom_ids[ks], geometry._kinds[ks], geometry._sizes[ks], geometry._vert_start[ks], geometry._vert_start[ks + 1],
+        geometry._verts, now, later,
+    )  # fmt: skip
     return now, later
+
+
+@numba.njit(cache=True, _nrt=False)  # no reference counting: see crossbfm.robots.separation
+def _lowest_material_points(geom_xpos, geom_xmat, geoms, kinds, sizes, starts, stops, verts, now, later):  # pragma: no cover (compiled)
+    for t in range(geom_xpos.shape[0]):
+        best_z, best = np.inf, 0
+        x = y = z = 0.0
+        for i in range(len(geoms)):  # the lowest of the geoms' lowest points (the first, on a tie)
+            g = geoms[i]
+            lx, ly, lz = _lowest_local_point(kinds[i], sizes[i], verts, starts[i], stops[i], geom_xmat[t, g, 2, 0], geom_xmat[t, g, 2, 1], geom_xmat[t, g, 2, 2])
+            low = geom_xpos[t, g, 2] + (geom_xmat[t, g, 2, 0] * lx + geom_xmat[t, g, 2, 1] * ly + geom_xmat[t, g, 2, 2] * lz)
+            if low < best_z:
+                best_z, best, x, y, z = low, g, lx, ly, lz
+        for j in range(3):
+            now[t, j] = geom_xpos[t, best, j] + (geom_xmat[t, best, j, 0] * x + geom_xmat[t, best, j, 1] * y + geom_xmat[t, best, j, 2] * z)
+            if t + 1 < geom_xpos.shape[0]:
+                later[t, j] = geom_xpos[t + 1, best, j] + (
+                    geom_xmat[t + 1, best, j, 0] * x + geom_xmat[t + 1, best, j, 1] * y + geom_xmat[t + 1, best, j, 2] * z
+                )
 
 
 def _mean_speed(step_xy_m: list[np.ndarray], keep: list[np.ndarray], dt_s: float) -> float:
