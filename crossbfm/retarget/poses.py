@@ -28,7 +28,6 @@ import weakref
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from crossbfm.retarget.slip import FootTrack, has_collision_geometry
@@ -53,22 +52,13 @@ class ClipPoses:
 
     def points_w(self, body_ids: np.ndarray, offsets_m: np.ndarray) -> np.ndarray:
         """``(T, K, 3)`` world positions of points ``offsets_m`` ``(K, 3)`` fixed in bodies ``body_ids``."""
+        from crossbfm.robots.pose_loops import points_w_frames  # imports numba: only where it is used
+
         num_frames = len(self.body_xpos)
         points = np.empty((num_frames, len(body_ids), 3))
         rotations = np.ascontiguousarray(self.body_xmat).reshape(num_frames, -1, 3, 3)
-        _points_w(np.ascontiguousarray(self.body_xpos), rotations, np.asarray(body_ids, np.int64), np.asarray(offsets_m, np.float64), points)
+        points_w_frames(np.ascontiguousarray(self.body_xpos), rotations, np.asarray(body_ids, np.int64), np.asarray(offsets_m, np.float64), points)
         return points
-
-
-@numba.njit(cache=True, _nrt=False)  # no reference counting: see crossbfm.robots.separation
-def _points_w(body_xpos, body_xmat, body_ids, offsets, points):  # pragma: no cover (compiled)
-    for t in range(body_xpos.shape[0]):
-        for k in range(len(body_ids)):
-            b = body_ids[k]
-            for i in range(3):
-                points[t, k, i] = body_xpos[t, b, i] + (
-                    body_xmat[t, b, i, 0] * offsets[k, 0] + body_xmat[t, b, i, 1] * offsets[k, 1] + body_xmat[t, b, i, 2] * offsets[k, 2]
-                )
 
 
 _OWN_COLLISION_MODELS: weakref.WeakKeyDictionary[RobotModel, tuple[object, threading.Lock]] = weakref.WeakKeyDictionary()

@@ -21,7 +21,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-import numba
 import numpy as np
 
 from crossbfm.robots.geometry import CollisionGeometry
@@ -37,48 +36,17 @@ def lowest_local_points(geometry: CollisionGeometry, k: int, row: np.ndarray) ->
     """``(T, 3)`` point of collision geom ``k`` (geom frame) with the least ``row @ point``: the lowest
     point when ``row`` ``(T, 3)`` holds the world z of each geom axis per frame (the extreme point
     along any direction ``-u`` given its geom-frame components); ``None`` for a plane."""
+    from crossbfm.robots.pose_loops import lowest_local_points_rows  # imports numba: only where it is used
+
     if geometry.types[k] not in _SUPPORTED:
         return None
     points = np.empty((len(row), 3))
     start, stop = geometry._vert_start[k], geometry._vert_start[k + 1]
-    _lowest_local_points(geometry._kinds[k], geometry._sizes[k], geometry._verts, start, stop, np.ascontiguousarray(row, np.float64), points)
+    lowest_local_points_rows(geometry._kinds[k], geometry._sizes[k], geometry._verts, start, stop, np.ascontiguousarray(row, np.float64), points)
     return points
 
 
 _SUPPORTED = (_SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _MESH)
-
-
-@numba.njit(cache=True, _nrt=False)  # no reference counting: see crossbfm.robots.separation
-def _lowest_local_points(kind, size, verts, start, stop, rows, points):  # pragma: no cover (compiled)
-    for t in range(rows.shape[0]):
-        points[t, 0], points[t, 1], points[t, 2] = _lowest_local_point(kind, size, verts, start, stop, rows[t, 0], rows[t, 1], rows[t, 2])
-
-
-@numba.njit(cache=True, inline="always", _nrt=False)
-def _lowest_local_point(kind, size, verts, start, stop, r0, r1, r2):  # pragma: no cover (compiled)
-    """The point of a geom of ``kind`` and ``size`` (mesh: extreme vertices ``verts[start:stop]``)
-    with the least ``r . point`` (geom frame); ``r`` = the world z of each geom axis."""
-    s0, s1, s2 = size[0], size[1], size[2]
-    if kind == _SPHERE:
-        return -s0 * r0, -s0 * r1, -s0 * r2
-    if kind == _CAPSULE:
-        return -s0 * r0, -s0 * r1, -s0 * r2 - s1 * np.sign(r2)
-    if kind == _ELLIPSOID:
-        norm = np.sqrt((s0 * s0) * (r0 * r0) + (s1 * s1) * (r1 * r1) + (s2 * s2) * (r2 * r2))
-        return -((s0 * s0) * r0) / norm, -((s1 * s1) * r1) / norm, -((s2 * s2) * r2) / norm
-    if kind == _CYLINDER:
-        radial = np.sqrt(r0 * r0 + r1 * r1)
-        if radial > 1e-12:
-            return -s0 * (r0 / radial), -s0 * (r1 / radial), -s1 * np.sign(r2)
-        return 0.0, 0.0, -s1 * np.sign(r2)
-    if kind == _BOX:
-        return -np.sign(r0) * s0, -np.sign(r1) * s1, -np.sign(r2) * s2
-    best, least = start, np.inf  # mesh
-    for v in range(start, stop):
-        value = r0 * verts[v, 0] + r1 * verts[v, 1] + r2 * verts[v, 2]
-        if value < least:
-            best, least = v, value
-    return verts[best, 0], verts[best, 1], verts[best, 2]
 
 
 def has_collision_geometry(geometry: CollisionGeometry, body: int) -> bool:
@@ -98,36 +66,19 @@ def lowest_material_points_w(
         ``(T, 3)`` world position of the lowest point at ``t``, and ``(T - 1, 3)`` world position
         at ``t + 1`` of the point that was lowest at ``t``.
     """
+    from crossbfm.robots.pose_loops import lowest_material_points_frames  # imports numba: only where it is used
+
     ks = np.array([k for k in range(len(geometry.geom_ids)) if geometry.geom_body[k] == body and geometry.types[k] in _SUPPORTED], np.int64)
     if not ks.size:
         raise ValueError(f"body {body} has no collision geom with a lowest point (see has_collision_geometry)")
     num_frames = len(geom_xpos)
     now, later = np.empty((num_frames, 3)), np.empty((max(num_frames - 1, 0), 3))
-    _lowest_material_points(
+    lowest_material_points_frames(
         np.ascontiguousarray(geom_xpos, np.float64), np.ascontiguousarray(geom_xmat, np.float64).reshape(num_frames, -1, 3, 3),
         geometry.geom_ids[ks], geometry._kinds[ks], geometry._sizes[ks], geometry._vert_start[ks], geometry._vert_start[ks + 1],
         geometry._verts, now, later,
     )  # fmt: skip
     return now, later
-
-
-@numba.njit(cache=True, _nrt=False)  # no reference counting: see crossbfm.robots.separation
-def _lowest_material_points(geom_xpos, geom_xmat, geoms, kinds, sizes, starts, stops, verts, now, later):  # pragma: no cover (compiled)
-    for t in range(geom_xpos.shape[0]):
-        best_z, best = np.inf, 0
-        x = y = z = 0.0
-        for i in range(len(geoms)):  # the lowest of the geoms' lowest points (the first, on a tie)
-            g = geoms[i]
-            lx, ly, lz = _lowest_local_point(kinds[i], sizes[i], verts, starts[i], stops[i], geom_xmat[t, g, 2, 0], geom_xmat[t, g, 2, 1], geom_xmat[t, g, 2, 2])
-            low = geom_xpos[t, g, 2] + (geom_xmat[t, g, 2, 0] * lx + geom_xmat[t, g, 2, 1] * ly + geom_xmat[t, g, 2, 2] * lz)
-            if low < best_z:
-                best_z, best, x, y, z = low, g, lx, ly, lz
-        for j in range(3):
-            now[t, j] = geom_xpos[t, best, j] + (geom_xmat[t, best, j, 0] * x + geom_xmat[t, best, j, 1] * y + geom_xmat[t, best, j, 2] * z)
-            if t + 1 < geom_xpos.shape[0]:
-                later[t, j] = geom_xpos[t + 1, best, j] + (
-                    geom_xmat[t + 1, best, j, 0] * x + geom_xmat[t + 1, best, j, 1] * y + geom_xmat[t + 1, best, j, 2] * z
-                )
 
 
 def _mean_speed(step_xy_m: list[np.ndarray], keep: list[np.ndarray], dt_s: float) -> float:

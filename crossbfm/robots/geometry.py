@@ -10,7 +10,6 @@ vertices). A clip's lowest points are one compiled loop over its frames.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
 
@@ -101,64 +100,13 @@ class CollisionGeometry:
             geom_xpos: ``(T, ngeom, 3)`` geom positions (``data.geom_xpos`` per frame).
             geom_xmat: ``(T, ngeom, 9)`` geom rotations (``data.geom_xmat`` per frame).
         """
+        from crossbfm.robots.pose_loops import lowest_point_z_frames  # imports numba: only where it is used
+
         used = np.ones(len(self.geom_ids), np.bool_) if bodies is None else np.isin(self.geom_body, bodies)
         lowest = np.empty(len(geom_xpos))
-        _lowest_point_z(
+        lowest_point_z_frames(
             np.ascontiguousarray(geom_xpos, np.float64), np.ascontiguousarray(geom_xmat, np.float64), self.geom_ids,
             used, self._kinds, self._sizes, self._vert_start, self._verts, self._probe_start, self._probes, self._reach_m,
             lowest,
         )  # fmt: skip
         return lowest
-
-
-@numba.njit(cache=True, _nrt=False)  # no reference counting: see crossbfm.robots.separation
-def _lowest_point_z(
-    geom_xpos, geom_xmat, geom_ids, used, kinds, sizes, vert_start, verts, probe_start, probes, reach, lowest
-):  # pragma: no cover (compiled)
-    num_frames = geom_xpos.shape[0]
-    for t in range(num_frames):
-        low_t = np.inf
-        for k in range(len(geom_ids)):  # the primitives' exact lowest points
-            if not used[k]:
-                continue
-            g, kind = geom_ids[k], kinds[k]
-            z = geom_xpos[t, g, 2]
-            r0, r1, r2 = geom_xmat[t, g, 6], geom_xmat[t, g, 7], geom_xmat[t, g, 8]  # world z of each geom axis
-            s0, s1, s2 = sizes[k, 0], sizes[k, 1], sizes[k, 2]
-            if kind == _SPHERE:
-                low = z - s0
-            elif kind == _CAPSULE:
-                low = z - s0 - s1 * abs(r2)
-            elif kind == _ELLIPSOID:
-                low = z - np.sqrt((s0 * r0) ** 2 + (s1 * r1) ** 2 + (s2 * r2) ** 2)
-            elif kind == _CYLINDER:
-                low = z - s1 * abs(r2) - s0 * np.sqrt(min(max(1.0 - r2 * r2, 0.0), 1.0))
-            elif kind == _BOX:
-                low = z - (abs(r0) * s0 + abs(r1) * s1 + abs(r2) * s2)
-            else:
-                continue
-            low_t = min(low_t, low)
-        bound = low_t  # an upper bound of the answer: any vertex is at or above its mesh's lowest point
-        for k in range(len(geom_ids)):
-            if used[k] and kinds[k] == _MESH:
-                bound = min(
-                    bound,
-                    _lowest_vertex_z(geom_xpos, geom_xmat, t, geom_ids[k], probes, probe_start[k], probe_start[k + 1]),
-                )
-        for k in range(len(geom_ids)):
-            if used[k] and kinds[k] == _MESH and geom_xpos[t, geom_ids[k], 2] - reach[k] <= bound + _BOUND_SLACK_M:
-                low_t = min(
-                    low_t,
-                    _lowest_vertex_z(geom_xpos, geom_xmat, t, geom_ids[k], verts, vert_start[k], vert_start[k + 1]),
-                )
-        lowest[t] = low_t
-
-
-@numba.njit(cache=True, inline="always", _nrt=False)
-def _lowest_vertex_z(geom_xpos, geom_xmat, t, g, verts, start, stop):  # pragma: no cover (compiled)
-    """Least world z over the rows ``start:stop`` of ``verts`` (geom ``g``'s frame) in frame ``t``."""
-    r0, r1, r2 = geom_xmat[t, g, 6], geom_xmat[t, g, 7], geom_xmat[t, g, 8]
-    least = np.inf
-    for v in range(start, stop):
-        least = min(least, r0 * verts[v, 0] + r1 * verts[v, 1] + r2 * verts[v, 2])
-    return geom_xpos[t, g, 2] + least
