@@ -186,7 +186,7 @@ class SeparationScreen:
             unproven = np.zeros((num_frames, len(self.kind)), np.bool_)
             unproven[:, self.geoms] = True
             return unproven
-        state = state or self.start()
+        state = self.start() if state is None else state
         unproven = np.zeros((num_frames, len(self.kind)), np.bool_)
         _unproven_geoms(
             np.ascontiguousarray(geom_xpos, np.float64),
