@@ -41,8 +41,8 @@ def lowest_local_points(geometry: CollisionGeometry, k: int, row: np.ndarray) ->
     if geometry.types[k] not in _SUPPORTED:
         return None
     points = np.empty((len(row), 3))
-    start, stop = geometry._vert_start[k], geometry._vert_start[k + 1]
-    lowest_local_points_rows(geometry._kinds[k], geometry._sizes[k], geometry._verts, start, stop, np.ascontiguousarray(row, np.float64), points)
+    start, stop = geometry.vertex_start[k], geometry.vertex_start[k + 1]
+    lowest_local_points_rows(geometry.types[k], geometry.sizes[k], geometry.vertices, start, stop, np.ascontiguousarray(row, np.float64), points)
     return points
 
 
@@ -75,8 +75,8 @@ def lowest_material_points_w(
     now, later = np.empty((num_frames, 3)), np.empty((max(num_frames - 1, 0), 3))
     lowest_material_points_frames(
         np.ascontiguousarray(geom_xpos, np.float64), np.ascontiguousarray(geom_xmat, np.float64).reshape(num_frames, -1, 3, 3),
-        geometry.geom_ids[ks], geometry._kinds[ks], geometry._sizes[ks], geometry._vert_start[ks], geometry._vert_start[ks + 1],
-        geometry._verts, now, later,
+        geometry.geom_ids[ks], geometry.types[ks], geometry.sizes[ks], geometry.vertex_start[ks], geometry.vertex_start[ks + 1],
+        geometry.vertices, now, later,
     )  # fmt: skip
     return now, later
 

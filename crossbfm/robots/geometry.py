@@ -41,7 +41,10 @@ class CollisionGeometry:
     contributes its colliding geoms, or its visual geoms (groups 0-2) where it has no colliding one.
 
     Attributes:
-        geom_ids: ``(G,)`` the geoms used.
+        geom_ids: ``(G,)`` the geoms used; ``geom_body``, ``types`` ``(G,)`` and ``sizes`` ``(G, 3)``
+            theirs (MuJoCo's body ids, geom types and sizes).
+        hull_vertices: ``{k: (3, V_k)}`` the extreme vertices of each mesh ``geom_ids[k]`` (geom frame [m]);
+            ``vertices`` ``(V, 3)`` all of them, geom ``k``'s in rows ``vertex_start[k]:vertex_start[k + 1]``.
         bodies_without_collision: Ids of the bodies whose visual geoms stand in (sorted).
     """
 
@@ -54,8 +57,8 @@ class CollisionGeometry:
         self.bodies_without_collision = tuple(sorted(set(model.geom_bodyid[stand_in].tolist())))
         self.geom_ids = np.flatnonzero(collides | stand_in)
         self.geom_body = model.geom_bodyid[self.geom_ids].copy()
-        self.types = model.geom_type[self.geom_ids].copy()
-        self.sizes = model.geom_size[self.geom_ids].copy()
+        self.types = model.geom_type[self.geom_ids].astype(np.int64)
+        self.sizes = np.ascontiguousarray(model.geom_size[self.geom_ids], np.float64)
         self.hull_vertices: dict[int, np.ndarray] = {}
         for k, g in enumerate(self.geom_ids):
             if self.types[k] == _MESH:
@@ -64,9 +67,9 @@ class CollisionGeometry:
                 vertices = np.asarray(model.mesh_vert[start : start + count], dtype=np.float64)
                 extreme = np.unique(np.argmax(_DIRECTIONS @ vertices.T, axis=1))
                 self.hull_vertices[k] = np.ascontiguousarray(vertices[extreme].T)  # (3, V)
-        # the meshes' extreme vertices in one (V, 3) array: geom k's are rows vert_start[k]:vert_start[k + 1];
-        # its farthest from the geom origin [m] (inf: not a mesh), and first the extreme vertices along
-        # the six axis directions (a cheap upper bound of its lowest point), rows probe_start[k]:probe_start[k + 1]
+        # per mesh, its farthest extreme vertex from the geom origin [m] (inf: not a mesh) and its extreme
+        # vertices along the six axis directions (a cheap upper bound of its lowest point), rows
+        # probe_start[k]:probe_start[k + 1] of one array
         verts, probes = [np.zeros((0, 3))], [np.zeros((0, 3))]
         self._reach_m = np.full(len(self.geom_ids), np.inf)
         for k, v in self.hull_vertices.items():
@@ -75,12 +78,10 @@ class CollisionGeometry:
             v = self.hull_vertices.get(k, np.zeros((3, 0)))
             verts.append(v.T)
             probes.append(v[:, np.unique(np.concatenate([v.argmin(axis=1), v.argmax(axis=1)]))].T if v.size else v.T)
-        self._vert_start = np.cumsum([0] + [len(v) for v in verts[1:]]).astype(np.int64)
+        self.vertex_start = np.cumsum([0] + [len(v) for v in verts[1:]]).astype(np.int64)
+        self.vertices = np.ascontiguousarray(np.concatenate(verts))
         self._probe_start = np.cumsum([0] + [len(v) for v in probes[1:]]).astype(np.int64)
-        self._verts = np.ascontiguousarray(np.concatenate(verts))
         self._probes = np.ascontiguousarray(np.concatenate(probes))
-        self._kinds = self.types.astype(np.int64)
-        self._sizes = np.ascontiguousarray(self.sizes, np.float64)
 
     def lowest_point_z(
         self, geom_xpos: np.ndarray, geom_xmat: np.ndarray, bodies: np.ndarray | None = None
@@ -105,8 +106,8 @@ class CollisionGeometry:
         used = np.ones(len(self.geom_ids), np.bool_) if bodies is None else np.isin(self.geom_body, bodies)
         lowest = np.empty(len(geom_xpos))
         lowest_point_z_frames(
-            np.ascontiguousarray(geom_xpos, np.float64), np.ascontiguousarray(geom_xmat, np.float64), self.geom_ids,
-            used, self._kinds, self._sizes, self._vert_start, self._verts, self._probe_start, self._probes, self._reach_m,
-            lowest,
+            np.ascontiguousarray(geom_xpos, np.float64),
+            np.ascontiguousarray(geom_xmat, np.float64).reshape(len(geom_xpos), -1, 9), self.geom_ids, used, self.types,
+            self.sizes, self.vertex_start, self.vertices, self._probe_start, self._probes, self._reach_m, lowest,
         )  # fmt: skip
         return lowest
