@@ -133,45 +133,16 @@ def test_human_foot_slip_follows_the_lowest_of_toe_and_heel():
     assert human_foot_slip_m_s(feet, 0.0, DT_S) == pytest.approx(0.01 / DT_S * 3 / 10)  # 3 left steps of 7, 7 right
 
 
-FOOT_SHAPES_XML = """<mujoco>
-  <asset><mesh name="wedge" vertex="0 0 0  0.2 0 0  0 0.1 0  0 0 0.05  0.2 0 0.05  0 0.1 0.05  0.05 0.03 -0.02"/></asset>
-  <worldbody>
-    <geom name="floor" type="plane" size="5 5 0.1"/>
-    <body pos="0 0 1"><freejoint/><geom type="sphere" size="0.11"/></body>
-    <body pos="1 0 1"><freejoint/><geom type="capsule" size="0.05 0.2"/></body>
-    <body pos="2 0 1"><freejoint/><geom type="ellipsoid" size="0.07 0.13 0.21"/></body>
-    <body pos="3 0 1"><freejoint/><geom type="cylinder" size="0.09 0.17"/></body>
-    <body pos="4 0 1"><freejoint/><geom type="box" size="0.05 0.12 0.23"/></body>
-    <body pos="5 0 1"><freejoint/><geom type="mesh" mesh="wedge"/></body>
-    <body pos="6 0 1"><freejoint/>
-      <geom type="box" size="0.1 0.05 0.02" pos="0 0 -0.1"/><geom type="sphere" size="0.04" pos="0.1 0 0.05"/>
-    </body>
-  </worldbody>
-</mujoco>"""
-
-
-def test_each_shapes_lowest_point_is_on_the_floor_at_its_distance_and_followed_as_the_same_point():
+def test_each_shapes_lowest_point_is_on_the_floor_at_its_distance_and_followed_as_the_same_point(tumbling_shapes):
     """Tumbling shapes (each primitive, a mesh, a two-geom foot): the lowest point lies at MuJoCo's
     distance from the floor, and one frame later it is the same point of the geometry."""
-    model = mujoco.MjModel.from_xml_string(FOOT_SHAPES_XML)
-    data = mujoco.MjData(model)
+    shapes = tumbling_shapes
+    model, geom_xpos, geom_xmat = shapes.model, shapes.geom_xpos, shapes.geom_xmat
     geometry = CollisionGeometry(model)
-    floor = model.geom("floor").id
-    rng = np.random.default_rng(3)
-    frames, bodies = 40, model.nbody - 1
-    geom_xpos, geom_xmat = np.empty((frames, model.ngeom, 3)), np.empty((frames, model.ngeom, 9))
-    distance = np.empty((frames, bodies))
-    for t in range(frames):
-        quat = rng.normal(size=(bodies, 4))
-        data.qpos.reshape(-1, 7)[:, 3:] = quat / np.linalg.norm(quat, axis=1, keepdims=True)
-        mujoco.mj_kinematics(model, data)
-        geom_xpos[t], geom_xmat[t] = data.geom_xpos, data.geom_xmat
-        for body in range(1, model.nbody):
-            geoms = range(model.body_geomadr[body], model.body_geomadr[body] + model.body_geomnum[body])
-            distance[t, body - 1] = min(mujoco.mj_geomDistance(model, data, floor, g, 10.0, None) for g in geoms)
+    frames = len(geom_xpos)
     for body in range(1, model.nbody):
         now, later = lowest_material_points_w(geometry, geom_xpos, geom_xmat, body)
-        np.testing.assert_allclose(now[:, 2], distance[:, body - 1], rtol=0, atol=1e-6, err_msg=f"body {body}")
+        np.testing.assert_allclose(now[:, 2], shapes.floor_distance_m[:, body - 1], rtol=0, atol=1e-6, err_msg=f"body {body}")
         # the point followed to t + 1 is the same point of the geom that holds it at t
         geoms = np.arange(model.body_geomadr[body], model.body_geomadr[body] + model.body_geomnum[body])
         rot = geom_xmat.reshape(frames, -1, 3, 3)

@@ -143,42 +143,18 @@ def test_mesh_lowest_point_matches_all_vertices():
         assert approx <= exact + 1e-3  # primitives may be lower still; meshes within 1 mm
 
 
-PRIMITIVES_XML = """<mujoco><worldbody>
-  <geom name="floor" type="plane" size="5 5 0.1"/>
-  <body pos="0 0 1"><freejoint/><geom type="sphere" size="0.11"/></body>
-  <body pos="1 0 1"><freejoint/><geom type="capsule" size="0.05 0.2"/></body>
-  <body pos="2 0 1"><freejoint/><geom type="ellipsoid" size="0.07 0.13 0.21"/></body>
-  <body pos="3 0 1"><freejoint/><geom type="cylinder" size="0.09 0.17"/></body>
-  <body pos="4 0 1"><freejoint/><geom type="box" size="0.05 0.12 0.23"/></body>
-</worldbody></mujoco>"""
-
-
-def test_primitive_lowest_points_are_their_distance_to_the_floor_at_any_orientation():
-    """Each primitive's lowest point, tumbled, against MuJoCo's own distance from the floor plane
-    (its analytic plane colliders; ellipsoids through its convex solver)."""
+def test_each_shapes_lowest_point_is_its_distance_to_the_floor_at_any_orientation(tumbling_shapes):
+    """Each primitive, a mesh and a two-geom body, tumbled, against MuJoCo's distance from the floor."""
     from crossbfm.robots.geometry import CollisionGeometry
 
-    model = mujoco.MjModel.from_xml_string(PRIMITIVES_XML)
-    data = mujoco.MjData(model)
+    shapes = tumbling_shapes
+    model = shapes.model
     geometry = CollisionGeometry(model)
-    floor = model.geom("floor").id
-    rng = np.random.default_rng(2)
-    frames = 50
-    geom_xpos, geom_xmat = np.empty((frames, model.ngeom, 3)), np.empty((frames, model.ngeom, 9))
-    expected = np.empty((frames, model.nbody - 1))
-    for t in range(frames):
-        quat = rng.normal(size=(model.nbody - 1, 4))
-        data.qpos.reshape(-1, 7)[:, 3:] = quat / np.linalg.norm(quat, axis=1, keepdims=True)
-        data.qpos.reshape(-1, 7)[:, 2] = rng.uniform(-0.1, 1.0, model.nbody - 1)
-        mujoco.mj_kinematics(model, data)
-        geom_xpos[t], geom_xmat[t] = data.geom_xpos, data.geom_xmat
-        for body in range(1, model.nbody):
-            geom = model.body_geomadr[body]
-            expected[t, body - 1] = mujoco.mj_geomDistance(model, data, floor, geom, 10.0, None)
     for body in range(1, model.nbody):
-        lowest = geometry.lowest_point_z(geom_xpos, geom_xmat, bodies=np.array([body]))
-        np.testing.assert_allclose(lowest, expected[:, body - 1], rtol=0, atol=1e-6, err_msg=f"geom type {model.geom_type[model.body_geomadr[body]]}")
-    np.testing.assert_allclose(geometry.lowest_point_z(geom_xpos, geom_xmat), expected.min(axis=1), rtol=0, atol=1e-6)
+        lowest = geometry.lowest_point_z(shapes.geom_xpos, shapes.geom_xmat, bodies=np.array([body]))
+        np.testing.assert_allclose(lowest, shapes.floor_distance_m[:, body - 1], rtol=0, atol=1e-6, err_msg=f"body {body}")
+    lowest = geometry.lowest_point_z(shapes.geom_xpos, shapes.geom_xmat)
+    np.testing.assert_allclose(lowest, shapes.floor_distance_m.min(axis=1), rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize("name", ["g1", "h1", "t1"])
