@@ -159,11 +159,11 @@ def measure_frames(
         ahead = min(stop + 1, num_frames)  # and the next block's first frame: the feet's points one frame later
         block = ClipPoses(*kinematics_frames(model, data, qpos[start:ahead], POSE_FIELDS).values(), None)
         count = stop - start
-        geom_xpos, geom_xmat = block.geom_xpos[:count], block.geom_xmat[:count]
+        own = ClipPoses(block.body_xpos[:count], block.body_xmat[:count], block.geom_xpos[:count], block.geom_xmat[:count], None)
         if screen is not None:
-            unproven[start:stop] = screen.unproven_geoms(geom_xpos, geom_xmat, state)
-        lowest_z[start:stop] = geometry.lowest_point_z(geom_xpos, geom_xmat)
-        points_w[start:stop] = block.points_w(point_bodies, point_offsets_m)[:count]
+            unproven[start:stop] = screen.unproven_geoms(own.geom_xpos, own.geom_xmat, state)
+        lowest_z[start:stop] = geometry.lowest_point_z(own.geom_xpos, own.geom_xmat)
+        points_w[start:stop] = own.points_w(point_bodies, point_offsets_m)
         for i, body in enumerate(feet):
             foot = FootTrack.of(geometry, block.geom_xpos, block.geom_xmat, block.body_xpos, body)
             origin_xy[i, start:stop] = foot.origin_xy_m[:count]

@@ -23,13 +23,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from crossbfm.robots.geometry import CollisionGeometry
+from crossbfm.robots.geometry import _BOX, _CAPSULE, _CYLINDER, _ELLIPSOID, _MESH, _SPHERE, CollisionGeometry
 
 if TYPE_CHECKING:
     from crossbfm.robots.model import RobotModel
 
 NEAR_FLOOR_M = 0.02
-_SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _MESH = 2, 3, 4, 5, 6, 7
 
 
 def lowest_local_points(geometry: CollisionGeometry, k: int, row: np.ndarray) -> np.ndarray | None:

@@ -98,10 +98,8 @@ def kinematics_frames(
     Returns:
         ``{field: (T, *shape)}`` (``xpos``: ``(T, nbody, 3)``); ``data`` holds the last frame after.
     """
+    qpos = _motion_qpos(model, qpos)
     num_frames = len(qpos)
-    qpos = np.ascontiguousarray(qpos, dtype=np.float64)
-    if qpos.shape != (num_frames, model.nq):
-        raise ValueError(f"qpos must be (T, {model.nq}), got {qpos.shape}")
     velocities = qvel is not None
     if velocities:
         qvel = np.ascontiguousarray(qvel, dtype=np.float64)
@@ -175,10 +173,8 @@ def contact_counts(
     kept on the geoms ``collidable[t]`` alone (zero on the rest); ``model``'s own bits are restored
     after. ``data`` holds the last frame's kinematics and contacts after.
     """
+    qpos = _motion_qpos(model, qpos)
     num_frames = len(qpos)
-    qpos = np.ascontiguousarray(qpos, dtype=np.float64)
-    if qpos.shape != (num_frames, model.nq):
-        raise ValueError(f"qpos must be (T, {model.nq}), got {qpos.shape}")
     frames = np.asarray(frames, dtype=np.int64)
     if frames.size and (frames.min() < 0 or frames.max() >= num_frames):
         raise ValueError(f"frames must lie in [0, {num_frames}), got {frames.min()}..{frames.max()}")
@@ -203,6 +199,14 @@ def contact_counts(
     return contacts
 
 
+def _motion_qpos(model, qpos: np.ndarray) -> np.ndarray:
+    """``qpos`` as a contiguous float64 ``(T, nq)`` array for the compiled loops, or a ``ValueError``."""
+    qpos = np.ascontiguousarray(qpos, dtype=np.float64)
+    if qpos.ndim != 2 or qpos.shape[1] != model.nq:
+        raise ValueError(f"qpos must be (T, {model.nq}), got {qpos.shape}")
+    return qpos
+
+
 def _ncon_view(data) -> np.ndarray:
     """A ``(1,)`` int32 array on ``data``'s ``ncon``, which the bindings expose as a Python int only;
     ``data`` must outlive the view.
@@ -210,20 +214,21 @@ def _ncon_view(data) -> np.ndarray:
     ``mjData`` declares ``ncon`` after the diagnostics that follow ``solver_fwdinv`` and before
     ``energy``, both of which the bindings expose as arrays on the struct: between the two, the
     one int32 that takes two values written through the bindings is ``ncon`` (restored after)."""
+    import mujoco
+
     start = data.solver_fwdinv.ctypes.data + data.solver_fwdinv.nbytes
     span = data.energy.ctypes.data - start
-    own = data.ncon
-    candidates = None
-    try:
-        for probe in (0x2B5C1D3E, 0x1E4A6F27):
-            data.ncon = probe
-            words = np.frombuffer(ctypes.string_at(start, span), np.int32)
-            found = set(np.flatnonzero(words == probe).tolist())
-            candidates = found if candidates is None else candidates & found
-    finally:
-        data.ncon = own
-    if start % 4 or span <= 0 or len(candidates) != 1:
-        import mujoco
-
+    candidates: set[int] = set()
+    if start % 4 == 0 and span > 0:
+        own = data.ncon
+        try:
+            for i, probe in enumerate((0x2B5C1D3E, 0x1E4A6F27)):
+                data.ncon = probe
+                words = np.frombuffer(ctypes.string_at(start, span), np.int32)
+                found = set(np.flatnonzero(words == probe).tolist())
+                candidates = found if i == 0 else candidates & found
+        finally:
+            data.ncon = own
+    if len(candidates) != 1:
         raise RuntimeError(f"cannot locate mjData.ncon in mujoco {mujoco.__version__}'s data layout")
     return np.ctypeslib.as_array((ctypes.c_int32 * 1).from_address(start + 4 * candidates.pop()))

@@ -15,8 +15,10 @@ import numpy as np
 
 from crossbfm.robots.geometry import _BOUND_SLACK_M, _BOX, _CAPSULE, _CYLINDER, _ELLIPSOID, _MESH, _SPHERE
 
+_COMPILE = {"cache": True, "_nrt": False}
 
-@numba.njit(cache=True, _nrt=False)
+
+@numba.njit(**_COMPILE)
 def lowest_point_z_frames(
     geom_xpos, geom_xmat, geom_ids, used, kinds, sizes, vert_start, verts, probe_start, probes, reach, lowest
 ):  # pragma: no cover (compiled)
@@ -61,7 +63,7 @@ def lowest_point_z_frames(
         lowest[t] = low_t
 
 
-@numba.njit(cache=True, inline="always", _nrt=False)
+@numba.njit(inline="always", **_COMPILE)
 def _lowest_vertex_z(geom_xpos, geom_xmat, t, g, verts, start, stop):  # pragma: no cover (compiled)
     """Least world z over the rows ``start:stop`` of ``verts`` (geom ``g``'s frame) in frame ``t``."""
     r0, r1, r2 = geom_xmat[t, g, 6], geom_xmat[t, g, 7], geom_xmat[t, g, 8]
@@ -71,14 +73,14 @@ def _lowest_vertex_z(geom_xpos, geom_xmat, t, g, verts, start, stop):  # pragma:
     return geom_xpos[t, g, 2] + least
 
 
-@numba.njit(cache=True, _nrt=False)
+@numba.njit(**_COMPILE)
 def lowest_local_points_rows(kind, size, verts, start, stop, rows, points):  # pragma: no cover (compiled)
     """``points[t]``: :func:`_lowest_local_point` of one geom for each row ``rows[t]``."""
     for t in range(rows.shape[0]):
         points[t, 0], points[t, 1], points[t, 2] = _lowest_local_point(kind, size, verts, start, stop, rows[t, 0], rows[t, 1], rows[t, 2])
 
 
-@numba.njit(cache=True, inline="always", _nrt=False)
+@numba.njit(inline="always", **_COMPILE)
 def _lowest_local_point(kind, size, verts, start, stop, r0, r1, r2):  # pragma: no cover (compiled)
     """The point of a geom of ``kind`` and ``size`` (mesh: extreme vertices ``verts[start:stop]``)
     with the least ``r . point`` (geom frame); ``r`` = the world z of each geom axis."""
@@ -105,7 +107,7 @@ def _lowest_local_point(kind, size, verts, start, stop, r0, r1, r2):  # pragma: 
     return verts[best, 0], verts[best, 1], verts[best, 2]
 
 
-@numba.njit(cache=True, _nrt=False)
+@numba.njit(**_COMPILE)
 def lowest_material_points_frames(geom_xpos, geom_xmat, geoms, kinds, sizes, starts, stops, verts, now, later):  # pragma: no cover (compiled)
     """``now[t]``: the world lowest point of ``geoms`` (one body's) in frame ``t``; ``later[t]``: the
     same point of the same geom in frame ``t + 1``."""
@@ -127,7 +129,7 @@ def lowest_material_points_frames(geom_xpos, geom_xmat, geoms, kinds, sizes, sta
 
 
 
-@numba.njit(cache=True, _nrt=False)
+@numba.njit(**_COMPILE)
 def points_w_frames(body_xpos, body_xmat, body_ids, offsets, points):  # pragma: no cover (compiled)
     """``points[t, k]``: the world position of ``offsets[k]`` fixed in body ``body_ids[k]`` in frame ``t``."""
     for t in range(body_xpos.shape[0]):

@@ -74,6 +74,7 @@ _FULL_SEARCH_EVERY = 8
 # and multiply-adds fused; no finite-math flags, and a 0/0 gives NaN (numpy's error model), which
 # fails every test it reaches: a NaN anywhere leaves its pair unproven.
 _FASTMATH = {"nsz", "arcp", "contract", "reassoc"}
+_COMPILE = {"cache": True, "fastmath": _FASTMATH, "error_model": "numpy", "_nrt": False}
 
 # support kinds (closed-form primitives, hull-graph meshes, vertex-list meshes, anything else)
 _UNSUPPORTED, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _HULL, _VERTICES = range(8)
@@ -285,7 +286,7 @@ def _mesh_hull(model, mesh: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return vert[global_id], ends - edge_adr, edges[edges >= 0]
 
 
-@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy", _nrt=False)
+@numba.njit(inline="always", **_COMPILE)
 def _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, wx, wy, wz, warm):
     """Support point (geom frame) of ``geom`` in direction ``w`` (geom frame, unit) and the vertex it
     ends on (meshes; ``warm`` otherwise). Hull meshes hill-climb from vertex ``warm``."""
@@ -330,7 +331,7 @@ def _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, n
     return verts[best, 0], verts[best, 1], verts[best, 2], best
 
 
-@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy", _nrt=False)
+@numba.njit(inline="always", **_COMPILE)
 def _world_support(
     geom_xpos, geom_xmat, t, geom, ux, uy, uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm
 ):
@@ -341,7 +342,7 @@ def _world_support(
     return geom_xpos[t, geom, 0] + x, geom_xpos[t, geom, 1] + y, geom_xpos[t, geom, 2] + z, vertex
 
 
-@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy", _nrt=False)
+@numba.njit(inline="always", **_COMPILE)
 def _rotate(geom_xmat, t, geom, x, y, z):
     """``xmat @ (x, y, z)``: a geom-frame vector in world coordinates."""
     rot = geom_xmat
@@ -352,7 +353,7 @@ def _rotate(geom_xmat, t, geom, x, y, z):
     )
 
 
-@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy", _nrt=False)
+@numba.njit(inline="always", **_COMPILE)
 def _rotate_back(geom_xmat, t, geom, x, y, z):
     """``xmat.T @ (x, y, z)``: a world vector in the geom's frame."""
     rot = geom_xmat
@@ -363,7 +364,7 @@ def _rotate_back(geom_xmat, t, geom, x, y, z):
     )
 
 
-@numba.njit(cache=True, fastmath=_FASTMATH, error_model="numpy", _nrt=False)
+@numba.njit(**_COMPILE)
 def _unproven_geoms(
     geom_xpos, geom_xmat, pairs, threshold, sphere_bound, kind, size, box_centre, box_half, vert_start, vert_count,
     verts, neighbour_start, neighbours, max_steps, retry_steps, rbound, geoms, frame_geom, axis_local, warm, support_a,
@@ -465,7 +466,7 @@ def _unproven_geoms(
     frames_seen[0] += num_frames
 
 
-@numba.njit(cache=True, fastmath=_FASTMATH, error_model="numpy", _nrt=False)
+@numba.njit(**_COMPILE)
 def _nearest_on_simplex(simplex, count):
     """Point of the simplex ``simplex[:count]`` (1-4 points) nearest the origin, and the number of
     points of the smallest face holding it, which are moved to the front of ``simplex``. The origin
@@ -513,7 +514,7 @@ _TETRAHEDRON_FACES = ((0, 1, 2, 3), (0, 1, 3, 2), (0, 2, 3, 1), (1, 2, 3, 0))
 """Each face of a tetrahedron's points 0-3, and the point opposite it."""
 
 
-@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy", _nrt=False)
+@numba.njit(inline="always", **_COMPILE)
 def _segment_nearest(simplex, i, j):
     """Point of segment ``simplex[i]``-``simplex[j]`` nearest the origin, the points of the face
     holding it (padded with the last) and their number."""
@@ -528,7 +529,7 @@ def _segment_nearest(simplex, i, j):
     return simplex[i, 0] + f * ex, simplex[i, 1] + f * ey, simplex[i, 2] + f * ez, i, j, j, 2
 
 
-@numba.njit(cache=True, fastmath=_FASTMATH, error_model="numpy", _nrt=False)
+@numba.njit(**_COMPILE)
 def _triangle_nearest(simplex, i, j, k):
     """Point of triangle ``simplex[i, j, k]`` nearest the origin, the points of the face holding it
     (a vertex, an edge or the triangle; padded with the last) and their number: the Voronoi
@@ -569,7 +570,7 @@ def _triangle_nearest(simplex, i, j, k):
     return ax + v * abx + w * acx, ay + v * aby + w * acy, az + v * abz + w * acz, i, j, k, 3
 
 
-@numba.njit(cache=True, inline="always", fastmath=_FASTMATH, error_model="numpy", _nrt=False)
+@numba.njit(inline="always", **_COMPILE)
 def _box_bottom(geom_xpos, geom_xmat, t, b, ux, uy, uz, box_centre, box_half):
     """Least ``u.x`` over geom ``b``'s bounding box (``geom_aabb``, in its frame) in frame ``t``, for world unit axis ``u``."""
     wx, wy, wz = _rotate_back(geom_xmat, t, b, ux, uy, uz)
