@@ -273,3 +273,25 @@ def test_a_model_without_collidable_pairs_has_every_frame_free():
         geom_xpos[t], geom_xmat[t] = data.geom_xpos, data.geom_xmat
     assert not screen.unproven_geoms(geom_xpos, geom_xmat).any()
     np.testing.assert_array_equal(mujoco_contacts(model, qpos), 0)
+
+
+def test_a_plane_is_never_proven_apart_by_its_bounding_sphere():
+    """MuJoCo gives a plane a bounding radius of zero (it is unbounded): a ball resting on the floor
+    metres from the plane's origin is in contact, and the screen must leave it to ``mj_collision``."""
+    model = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><geom type="plane" size="0 0 1"/>'
+        '<body><freejoint/><geom type="sphere" size="0.1"/></body></worldbody></mujoco>'
+    )
+    qpos = np.tile(model.qpos0, (40, 1))
+    qpos[:, 0] = np.linspace(0.0, 8.0, 40)  # along the floor, away from the plane's origin
+    qpos[:, 2] = np.where(np.arange(40) % 2, 0.09, 0.5)  # resting on it, then well above
+    data = mujoco.MjData(model)
+    geom_xpos, geom_xmat = np.empty((40, model.ngeom, 3)), np.empty((40, model.ngeom, 9))
+    for t, q in enumerate(qpos):
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        geom_xpos[t], geom_xmat[t] = data.geom_xpos, data.geom_xmat
+    reference = mujoco_contacts(model, qpos)
+    np.testing.assert_array_equal(reference > 0, np.arange(40) % 2 == 1)
+    unproven = SeparationScreen.of_model(model).unproven_geoms(geom_xpos, geom_xmat)
+    assert unproven.any(axis=1)[reference > 0].all()

@@ -89,7 +89,8 @@ class SeparationScreen:
             pair's axis is kept).
         threshold_m: ``(P,)`` pair margin (MuJoCo's: the larger geom margin) plus the tolerance
             (:data:`TOLERANCE_M`).
-        sphere_bound_m: ``(P,)`` sum of the bounding-sphere radii plus ``threshold_m``.
+        sphere_bound_m: ``(P,)`` sum of the bounding-sphere radii plus ``threshold_m`` (infinite
+            for a pair with a plane).
         kind: ``(ngeom,)`` support kind; ``size`` ``(ngeom, 3)`` MuJoCo geom sizes [m].
         box_centre, box_half: ``(ngeom, 3)`` each geom's bounding box in its own frame (``geom_aabb``) [m].
         vert_start, vert_count: ``(ngeom,)`` a mesh geom's hull vertices in ``verts`` ``(V, 3)``
@@ -157,7 +158,7 @@ class SeparationScreen:
         return cls(
             pairs=pairs,
             threshold_m=threshold,
-            sphere_bound_m=model.geom_rbound[pairs[:, 0]] + model.geom_rbound[pairs[:, 1]] + threshold,
+            sphere_bound_m=_sphere_bounds(model.geom_rbound, pairs, threshold),
             kind=kind,
             size=np.array(model.geom_size, np.float64),
             box_centre=np.array(model.geom_aabb[:, :3], np.float64),
@@ -264,6 +265,14 @@ def collidable_pairs(model) -> np.ndarray:
     signature = (np.minimum(body1, body2).astype(np.int64) << 16) + np.maximum(body1, body2)
     keep &= ~np.isin(signature, np.asarray(model.exclude_signature[: model.nexclude], np.int64))
     return np.stack([geom1[keep], geom2[keep]], axis=1).astype(np.int64)
+
+
+def _sphere_bounds(rbound_m: np.ndarray, pairs: np.ndarray, threshold_m: np.ndarray) -> np.ndarray:
+    """``(P,)`` the centre distance beyond which a pair's bounding spheres (``geom_rbound``) are
+    apart by more than ``threshold_m``; infinite for a pair with a geom of radius zero, which MuJoCo
+    gives a plane (unbounded: it skips the sphere test there, and so does the screen)."""
+    first, second = rbound_m[pairs[:, 0]], rbound_m[pairs[:, 1]]
+    return np.where((first > 0) & (second > 0), first + second + threshold_m, np.inf)
 
 
 def _mesh_hull(model, mesh: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
