@@ -25,7 +25,11 @@ slip), ``-collision`` (mink's collision-avoidance limit on: self-contacts and it
 Speed columns: "frames/s" IK frames per CPU-second, "e2e f/s" frames per CPU-second of the whole
 ``retarget_clip`` call (targets, IK, post-IK pass), "post/IK %" the post-IK pass's CPU time over
 the IK's (issue #18's target: <= 15 %), "contacts/IK %" the part of it that is the exact self-contact test
-(MuJoCo's ``mj_collision`` on every frame; the pass timed again on the same frames with and without it). ``--baseline DIR ...`` first times the toolkit at each ``DIR`` (a checkout from before a change,
+(MuJoCo's ``mj_collision`` on every frame; the pass timed again on the same frames with and without it),
+"MuJoCo/IK %" the part of the pass that runs inside MuJoCo's own functions, which no change to the
+toolkit's code can take out while the contact counts stay ``mj_collision``'s: ``mj_kinematics`` on
+every frame and ``mj_kinematics`` + ``mj_collision`` on the frames the screen leaves, with only the
+geoms it leaves colliding (:func:`mujoco_cpu_s`). ``--baseline DIR ...`` first times the toolkit at each ``DIR`` (a checkout from before a change,
 its package first on ``PYTHONPATH``) by ``_retarget_baseline.py``, which uses only the APIs every
 checkout has (so the filing baseline of issues #14 and #18, a575c5a, runs): the methods with a toolkit
 backend and default target settings, at the same IK settings; then runs here and prints both speeds
@@ -85,6 +89,7 @@ COLUMNS = (
     ("fps_end_to_end", "e2e f/s", "{:.0f}"),
     ("post_ik_share", "post/IK %", "{:.0f}"),
     ("self_contact_share", "contacts/IK %", "{:.0f}"),
+    ("mujoco_share", "MuJoCo/IK %", "{:.0f}"),
     ("key_body_error_mean_m", "key err cm", "{:.1f}"),
     ("key_body_error_elbow_mean_m", "elbow cm", "{:.1f}"),
     ("key_body_error_arm_tip_mean_m", "arm tip cm", "{:.1f}"),
@@ -104,7 +109,7 @@ CM_KEYS = (
     "key_body_error_mean_m", "key_body_error_elbow_mean_m", "key_body_error_arm_tip_mean_m", "lowest_point_m",
     "foot_slip_body_origin_m_s", "foot_slip_contact_point_m_s", "human_toe_slip_m_s", "human_foot_slip_m_s",
 )
-PERCENT_KEYS = ("penetration_frames_share", "floating_frames_share", "post_ik_share", "self_contact_share")
+PERCENT_KEYS = ("penetration_frames_share", "floating_frames_share", "post_ik_share", "self_contact_share", "mujoco_share")
 
 
 def _with_sites(robot: RobotModel) -> tuple[object, list[tuple[str, str]]]:
@@ -220,6 +225,7 @@ def run_one(method: str, robot: RobotModel, human, reference: np.ndarray | None)
     metrics["post_ik_share"] = result.timings_s.get("post_ik_cpu_s", float("nan")) / ik_cpu
     metrics["non_ik_share"] = (total_cpu - ik_cpu) / ik_cpu
     metrics["self_contact_share"] = self_contact_cpu_s(robot, result.motion.qpos) / ik_cpu
+    metrics["mujoco_share"] = mujoco_cpu_s(robot, result.motion.qpos) / ik_cpu
     if reference is not None:
         metrics["joint_mae_rad"] = joint_mae_rad(result.motion.joint_pos_rad, reference[:, 7:])
     return metrics
@@ -237,6 +243,26 @@ def self_contact_cpu_s(robot: RobotModel, qpos: np.ndarray) -> float:
     return max(0.0, (time.process_time() - middle) - (middle - started))
 
 
+def mujoco_cpu_s(robot: RobotModel, qpos: np.ndarray) -> float:
+    """CPU time [s] of the MuJoCo calls the post-IK pass makes on ``qpos`` ``(T, nq)``, run again
+    alone: ``mj_kinematics`` on every frame (its poses copied out) and, on the frames the
+    separation screen leaves, ``mj_kinematics`` + ``mj_collision`` with the geoms it leaves."""
+    import mujoco
+
+    from crossbfm.retarget.poses import POSE_FIELDS, self_contact_counts
+    from crossbfm.robots.mujoco_frames import kinematics_frames
+
+    data = mujoco.MjData(robot.model)
+    started = time.process_time()
+    poses = kinematics_frames(robot.model, data, qpos, POSE_FIELDS)
+    kinematics = time.process_time() - started
+    screen = robot.separation
+    unproven = screen.unproven_geoms(poses["geom_xpos"], poses["geom_xmat"]) if screen is not None else None
+    started = time.process_time()
+    self_contact_counts(robot, data, qpos, unproven)
+    return kinematics + time.process_time() - started
+
+
 def _mean(rows: list[dict], key: str) -> float | None:
     values = [r[key] for r in rows if key in r]
     if not values:
@@ -247,7 +273,7 @@ def _mean(rows: list[dict], key: str) -> float | None:
         return int(sum(values))
     if key in ("fps", "fps_wall", "fps_end_to_end"):  # frames over time, summed
         return sum(r["frames"] for r in rows) / sum(r["frames"] / r[key] for r in rows)
-    if key in ("post_ik_share", "self_contact_share", "non_ik_share"):  # time over IK time, both summed
+    if key in ("post_ik_share", "self_contact_share", "mujoco_share", "non_ik_share"):  # time over IK time, both summed
         return sum(r[key] * r["frames"] / r["fps"] for r in rows) / sum(r["frames"] / r["fps"] for r in rows)
     if key == "key_body_error_max_m":
         return max(values)
