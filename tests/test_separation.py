@@ -13,6 +13,7 @@ from crossbfm.datasets.bvh import load_bvh
 from crossbfm.retarget.poses import bounding_volume_marks_off, clip_poses
 from crossbfm.retarget.retargeter import retarget_clip
 from crossbfm.robots import compile_robot
+from crossbfm.robots.mujoco_frames import kinematics_frames
 from crossbfm.robots.separation import (
     _HULL,
     TOLERANCE_M,
@@ -35,6 +36,12 @@ def mujoco_contacts(model, qpos: np.ndarray) -> np.ndarray:
             mujoco.mj_collision(model, data)
             counts[t] = data.ncon
     return counts
+
+
+def geom_poses(model, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``geom_xpos`` ``(T, ngeom, 3)`` and ``geom_xmat`` ``(T, ngeom, 9)`` after ``mj_kinematics`` of each frame."""
+    poses = kinematics_frames(model, mujoco.MjData(model), qpos, ("geom_xpos", "geom_xmat"))
+    return poses["geom_xpos"], poses["geom_xmat"]
 
 
 def smooth_random_motion(robot, num_frames: int, seed: int, amplitude: float = 0.6) -> np.ndarray:
@@ -214,14 +221,7 @@ def test_margins_and_mujocos_filters_decide_which_frames_are_free():
     gaps_m = np.linspace(-0.004, 0.03, 69)  # box face at x = 0.1, octahedron tip at 0.2 + right_x
     qpos = np.zeros((len(gaps_m), model.nq))
     qpos[:, model.joint("right_x").qposadr[0]] = gaps_m - 0.1
-    data = mujoco.MjData(model)
-    geom_xpos = np.empty((len(qpos), model.ngeom, 3))
-    geom_xmat = np.empty((len(qpos), model.ngeom, 9))
-    for t, q in enumerate(qpos):
-        data.qpos[:] = q
-        mujoco.mj_kinematics(model, data)
-        geom_xpos[t], geom_xmat[t] = data.geom_xpos, data.geom_xmat
-    unproven = screen.unproven_geoms(geom_xpos, geom_xmat)
+    unproven = screen.unproven_geoms(*geom_poses(model, qpos))
     free = ~unproven.any(axis=1)
     reference = mujoco_contacts(model, qpos)
     margin = 0.01
@@ -265,13 +265,7 @@ def test_a_model_without_collidable_pairs_has_every_frame_free():
     assert len(screen.pairs) == 0
     qpos = np.tile(model.qpos0, (5, 1))
     qpos[:, 2] = np.linspace(0.0, 1.0, 5)
-    data = mujoco.MjData(model)
-    geom_xpos, geom_xmat = np.empty((5, model.ngeom, 3)), np.empty((5, model.ngeom, 9))
-    for t, q in enumerate(qpos):
-        data.qpos[:] = q
-        mujoco.mj_kinematics(model, data)
-        geom_xpos[t], geom_xmat[t] = data.geom_xpos, data.geom_xmat
-    assert not screen.unproven_geoms(geom_xpos, geom_xmat).any()
+    assert not screen.unproven_geoms(*geom_poses(model, qpos)).any()
     np.testing.assert_array_equal(mujoco_contacts(model, qpos), 0)
 
 
@@ -285,13 +279,7 @@ def test_a_plane_is_never_proven_apart_by_its_bounding_sphere():
     qpos = np.tile(model.qpos0, (40, 1))
     qpos[:, 0] = np.linspace(0.0, 8.0, 40)  # along the floor, away from the plane's origin
     qpos[:, 2] = np.where(np.arange(40) % 2, 0.09, 0.5)  # resting on it, then well above
-    data = mujoco.MjData(model)
-    geom_xpos, geom_xmat = np.empty((40, model.ngeom, 3)), np.empty((40, model.ngeom, 9))
-    for t, q in enumerate(qpos):
-        data.qpos[:] = q
-        mujoco.mj_kinematics(model, data)
-        geom_xpos[t], geom_xmat[t] = data.geom_xpos, data.geom_xmat
     reference = mujoco_contacts(model, qpos)
     np.testing.assert_array_equal(reference > 0, np.arange(40) % 2 == 1)
-    unproven = SeparationScreen.of_model(model).unproven_geoms(geom_xpos, geom_xmat)
+    unproven = SeparationScreen.of_model(model).unproven_geoms(*geom_poses(model, qpos))
     assert unproven.any(axis=1)[reference > 0].all()
