@@ -18,6 +18,8 @@ from crossbfm.robots.separation import (
     _HULL,
     TOLERANCE_M,
     SeparationScreen,
+    _cube_cell,
+    _cube_cell_centres,
     _support,
     collidable_pairs,
 )
@@ -78,11 +80,33 @@ def test_hull_supports_climb_to_the_maximum_over_every_mesh_vertex():
         directions /= np.linalg.norm(directions, axis=1, keepdims=True)
         starts = rng.integers(screen.vert_start[geom], screen.vert_start[geom] + screen.vert_count[geom], size=50)
         for direction, start in zip(directions, starts, strict=True):
-            point = _support(
-                geom, screen.kind, screen.size, screen.vert_start, screen.vert_count, screen.verts,
-                screen.neighbour_start, screen.neighbours, *direction, start,
-            )[:3]  # fmt: skip
-            assert np.dot(point, direction) == pytest.approx((vertices @ direction).max(), abs=1e-12)
+            # from the better of a random vertex and the cube-map start, then from the random vertex alone
+            for climb_start in (screen.climb_start, np.full_like(screen.climb_start, start)):
+                point = _support(
+                    geom, screen.kind, screen.size, screen.vert_start, screen.vert_count, screen.verts,
+                    screen.neighbour_start, screen.neighbours, climb_start, *direction, start,
+                )[:3]  # fmt: skip
+                assert np.dot(point, direction) == pytest.approx((vertices @ direction).max(), abs=1e-12)
+
+
+def test_climb_starts_are_the_supports_at_the_centres_of_the_cells_directions_fall_in():
+    model = compile_robot("g1").model
+    screen = SeparationScreen.of_model(model)
+    centres = _cube_cell_centres()
+    cells = centres.shape[1]
+    for face, i, j in np.ndindex(centres.shape[:3]):
+        direction = centres[face, i, j] / np.linalg.norm(centres[face, i, j])
+        assert _cube_cell(*direction, cells) == (face, i, j)
+        # a direction anywhere inside the cell falls in it too
+        inside = centres[face, i, j] + 0.49 * (2.0 / cells) * (np.abs(centres[face, i, j]) != 1.0)
+        assert _cube_cell(*inside, cells) == (face, i, j)
+    for geom in [int(g) for g in np.unique(screen.pairs) if screen.kind[g] == _HULL]:
+        hull = screen.verts[screen.vert_start[geom] : screen.vert_start[geom] + screen.vert_count[geom]]
+        for face, i, j in np.ndindex(centres.shape[:3]):
+            values = hull.astype(np.float64) @ centres[face, i, j]
+            assert values[screen.climb_start[geom, face, i, j] - screen.vert_start[geom]] == values.max()
+    face, i, j = _cube_cell(np.nan, 0.3, 0.1, cells)  # a NaN direction still reads inside the map
+    assert 0 <= face < 6 and 0 <= i < cells and 0 <= j < cells
 
 
 PRIMITIVES_XML = """
@@ -127,7 +151,7 @@ def test_primitive_supports_are_the_furthest_points_of_their_shapes():
             direction /= np.linalg.norm(direction)
             point = np.array(
                 _support(geom, screen.kind, screen.size, screen.vert_start, screen.vert_count, screen.verts,
-                         screen.neighbour_start, screen.neighbours, *direction, 0)[:3]
+                         screen.neighbour_start, screen.neighbours, screen.climb_start, *direction, 0)[:3]
             )  # fmt: skip
             furthest = (samples @ direction).max()
             assert point @ direction >= furthest - 1e-12, model.geom(geom).name

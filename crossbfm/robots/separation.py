@@ -29,8 +29,13 @@ Per frame and pair, cheapest test first:
    direction to the nearest point found. The search gives up after :data:`GJK_STEPS`, or
    :data:`RETRY_STEPS` for a pair that failed last time (in contact, most likely).
 
-Mesh supports hill-climb on MuJoCo's hull graph, starting at the vertex that supported the pair
-last time. On a convex hull a climb ends only at the maximum.
+Mesh supports hill-climb on MuJoCo's hull graph. A climb starts at the better (along the
+direction) of two vertices: the one that supported the pair last time, and the support at the
+centre of the direction's cell on a cube map of :data:`CLIMB_CELLS` x :data:`CLIMB_CELLS` cells a
+face, found once per mesh. The first suits the kept axis, which turns little between frames; the
+second the GJK steps' new directions, which may turn far. On a convex hull a climb ends only at the
+maximum, so where it starts changes how long it takes, never where it ends. Hull vertices stay in
+MuJoCo's single precision (``mesh_vert``), with 32-bit graph indices: the climbs read half the memory.
 
 Pairs are those MuJoCo's broadphase and body filters can pass: bitmasks, the same weld body, the
 parent weld body, excluded body pairs. Models with explicit ``<pair>`` elements, flexes or the
@@ -64,6 +69,11 @@ come apart soon finds an axis."""
 
 _FULL_SEARCH_EVERY = 8
 
+CLIMB_CELLS = 8
+"""Cells along each edge of a cube face in the climb-start map (6 x 8 x 8 directions a mesh):
+on G1's retargeted clips the screen takes 0.8x the time of warm starts alone; 4 or 16 cells
+a face do no better."""
+
 # The compiled functions run without numba's reference counting (``_nrt=False``, so they allocate
 # nothing): with it, every array handed to an inlined support function was counted up and down
 # with atomic instructions, 13 % of the screen's time on G1 (``perf``); without, the screen is
@@ -94,8 +104,10 @@ class SeparationScreen:
         kind: ``(ngeom,)`` support kind; ``size`` ``(ngeom, 3)`` MuJoCo geom sizes [m].
         box_centre, box_half: ``(ngeom, 3)`` each geom's bounding box in its own frame (``geom_aabb``) [m].
         vert_start, vert_count: ``(ngeom,)`` a mesh geom's hull vertices in ``verts`` ``(V, 3)``
-            (geom frame [m]); ``neighbour_start`` ``(V + 1,)`` and ``neighbours`` list each
+            float32 (geom frame [m]); ``neighbour_start`` ``(V + 1,)`` and ``neighbours`` list each
             vertex's hull-graph neighbours (rows of ``verts``).
+        climb_start: ``(ngeom, 6, CLIMB_CELLS, CLIMB_CELLS)`` per hull mesh, the row of ``verts``
+            that supports the mesh along the centre of each cube-map cell (:func:`_cube_cell`).
         rbound_m: ``(ngeom,)`` bounding-sphere radii about the geom origins (``geom_rbound``) [m].
         geoms: ``(G,)`` the geoms of the pairs; ``travel_frame_geom`` the one on the root-most body,
             in whose frame travel is summed.
@@ -113,6 +125,7 @@ class SeparationScreen:
     verts: np.ndarray
     neighbour_start: np.ndarray
     neighbours: np.ndarray
+    climb_start: np.ndarray
     rbound_m: np.ndarray
     geoms: np.ndarray
     travel_frame_geom: int
@@ -137,7 +150,7 @@ class SeparationScreen:
         kind = np.full(model.ngeom, _UNSUPPORTED, np.int64)
         vert_start = np.zeros(model.ngeom, np.int64)
         vert_count = np.zeros(model.ngeom, np.int64)
-        verts, degrees, neighbours = [np.zeros((0, 3))], [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+        verts, degrees, neighbours = [np.zeros((0, 3), np.float32)], [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
         num_verts = 0
         geoms = np.unique(pairs)  # the geoms of some pair
         for geom in geoms:
@@ -155,6 +168,7 @@ class SeparationScreen:
         # the first geom of each pair keeps its support along the pair's axis: the one whose climb costs more
         swap = vert_count[pairs[:, 1]] > vert_count[pairs[:, 0]]
         pairs[swap] = pairs[swap][:, ::-1]
+        verts = np.concatenate(verts)
         return cls(
             pairs=pairs,
             threshold_m=threshold,
@@ -165,9 +179,10 @@ class SeparationScreen:
             box_half=np.array(model.geom_aabb[:, 3:], np.float64),
             vert_start=vert_start,
             vert_count=vert_count,
-            verts=np.ascontiguousarray(np.concatenate(verts)),
-            neighbour_start=np.concatenate([[0], np.cumsum(np.concatenate(degrees))]).astype(np.int64),
-            neighbours=np.concatenate(neighbours).astype(np.int64),
+            verts=np.ascontiguousarray(verts),
+            neighbour_start=np.concatenate([[0], np.cumsum(np.concatenate(degrees))]).astype(np.int32),
+            neighbours=np.concatenate(neighbours).astype(np.int32),
+            climb_start=_climb_starts(kind, vert_start, vert_count, verts),
             rbound_m=np.array(model.geom_rbound, np.float64),
             geoms=geoms,
             travel_frame_geom=int(min(geoms, key=lambda g: (model.geom_bodyid[g] == 0, model.geom_bodyid[g], g), default=0)),
@@ -194,7 +209,7 @@ class SeparationScreen:
             np.ascontiguousarray(geom_xpos, np.float64),
             np.ascontiguousarray(geom_xmat, np.float64).reshape(num_frames, -1, 3, 3),
             self.pairs, self.threshold_m, self.sphere_bound_m, self.kind, self.size, self.box_centre, self.box_half,
-            self.vert_start, self.vert_count, self.verts, self.neighbour_start, self.neighbours, GJK_STEPS, RETRY_STEPS,
+            self.vert_start, self.vert_count, self.verts, self.neighbour_start, self.neighbours, self.climb_start, GJK_STEPS, RETRY_STEPS,
             self.rbound_m, self.geoms, self.travel_frame_geom, *(getattr(state, f.name) for f in fields(state)), unproven,
             np.empty((4, 3)),
         )  # fmt: skip
@@ -276,11 +291,11 @@ def _sphere_bounds(rbound_m: np.ndarray, pairs: np.ndarray, threshold_m: np.ndar
 
 
 def _mesh_hull(model, mesh: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A mesh's hull vertices ``(H, 3)`` (geom frame [m]), each one's number of hull-graph
+    """A mesh's hull vertices ``(H, 3)`` float32 (geom frame [m]), each one's number of hull-graph
     neighbours ``(H,)`` and the neighbours in order (hull-vertex indices), from MuJoCo's
     ``mesh_graph``; all its vertices and no neighbours where MuJoCo keeps no graph."""
     start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
-    vert = np.asarray(model.mesh_vert[start : start + count], np.float64)
+    vert = np.asarray(model.mesh_vert[start : start + count], np.float32)
     graph_adr = model.mesh_graphadr[mesh]
     if graph_adr < 0:
         return vert, np.zeros(count, np.int64), np.zeros(0, np.int64)
@@ -295,10 +310,55 @@ def _mesh_hull(model, mesh: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return vert[global_id], ends - edge_adr, edges[edges >= 0]
 
 
+def _cube_cell_centres() -> np.ndarray:
+    """``(6, CLIMB_CELLS, CLIMB_CELLS, 3)`` the (unnormalised) centre direction of each cube-map
+    cell, laid out as :func:`_cube_cell` reads a direction."""
+    centre = (np.arange(CLIMB_CELLS) + 0.5) / CLIMB_CELLS * 2.0 - 1.0
+    first, second = np.meshgrid(centre, centre, indexing="ij")
+    one = np.ones_like(first)
+    return np.stack(
+        [np.stack(axes, axis=-1) for axes in (
+            (one, first, second), (-one, first, second), (first, one, second),
+            (first, -one, second), (first, second, one), (first, second, -one),
+        )]
+    )  # fmt: skip
+
+
+def _climb_starts(kind: np.ndarray, vert_start: np.ndarray, vert_count: np.ndarray, verts: np.ndarray) -> np.ndarray:
+    """``(ngeom, 6, CLIMB_CELLS, CLIMB_CELLS)`` int32: for each hull mesh, the row of ``verts`` that
+    supports it along each cube-map cell's centre direction (zero for the other geoms)."""
+    centres = _cube_cell_centres().reshape(-1, 3)
+    starts = np.zeros((len(kind), 6, CLIMB_CELLS, CLIMB_CELLS), np.int32)
+    for geom in np.flatnonzero(kind == _HULL):
+        hull = verts[vert_start[geom] : vert_start[geom] + vert_count[geom]].astype(np.float64)
+        starts[geom] = (vert_start[geom] + np.argmax(centres @ hull.T, axis=1)).reshape(6, CLIMB_CELLS, CLIMB_CELLS)
+    return starts
+
+
 @numba.njit(inline="always", **_COMPILE)
-def _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, wx, wy, wz, warm):
+def _cube_cell(wx, wy, wz, cells):
+    """The cube-map cell ``(face, i, j)`` of direction ``w``: the face of its largest component
+    (+x, -x, +y, -y, +z, -z), and the other two components over that one, each in ``[-1, 1]``,
+    cut into ``cells``. Any cell for a direction with a NaN."""
+    ax, ay, az = abs(wx), abs(wy), abs(wz)
+    if ax >= ay and ax >= az:
+        face, first, second, largest = (0 if wx > 0 else 1), wy, wz, ax
+    elif ay >= az:
+        face, first, second, largest = (2 if wy > 0 else 3), wx, wz, ay
+    else:
+        face, first, second, largest = (4 if wz > 0 else 5), wx, wy, az
+    i = (first / largest + 1.0) * 0.5 * cells
+    j = (second / largest + 1.0) * 0.5 * cells
+    i = min(i, cells - 1.0) if i >= 0.0 else 0.0  # NaN fails the test: cell 0
+    j = min(j, cells - 1.0) if j >= 0.0 else 0.0
+    return face, int(i), int(j)
+
+
+@numba.njit(inline="always", **_COMPILE)
+def _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, climb_start, wx, wy, wz, warm):
     """Support point (geom frame) of ``geom`` in direction ``w`` (geom frame, unit) and the vertex it
-    ends on (meshes; ``warm`` otherwise). Hull meshes hill-climb from vertex ``warm``."""
+    ends on (meshes; ``warm`` otherwise). Hull meshes hill-climb from vertex ``warm`` or from the
+    support at the centre of ``w``'s cube-map cell (``climb_start``), whichever lies further along ``w``."""
     k = kind[geom]
     r = size[geom, 0]
     if k == _SPHERE:
@@ -329,6 +389,11 @@ def _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, n
             if value > best_value:
                 best, best_value = v, value
         return verts[best, 0], verts[best, 1], verts[best, 2], best
+    face, i, j = _cube_cell(wx, wy, wz, climb_start.shape[2])
+    start = climb_start[geom, face, i, j]
+    value = verts[start, 0] * wx + verts[start, 1] * wy + verts[start, 2] * wz
+    if value > best_value:
+        best, best_value = start, value
     climbing = True
     while climbing:
         climbing = False
@@ -342,11 +407,11 @@ def _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, n
 
 @numba.njit(inline="always", **_COMPILE)
 def _world_support(
-    geom_xpos, geom_xmat, t, geom, ux, uy, uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm
+    geom_xpos, geom_xmat, t, geom, ux, uy, uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, climb_start, warm
 ):
     """World support point of ``geom`` in frame ``t`` in world direction ``u``, and the vertex it ends on."""
     wx, wy, wz = _rotate_back(geom_xmat, t, geom, ux, uy, uz)
-    x, y, z, vertex = _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, wx, wy, wz, warm)
+    x, y, z, vertex = _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, climb_start, wx, wy, wz, warm)
     x, y, z = _rotate(geom_xmat, t, geom, x, y, z)
     return geom_xpos[t, geom, 0] + x, geom_xpos[t, geom, 1] + y, geom_xpos[t, geom, 2] + z, vertex
 
@@ -376,7 +441,7 @@ def _rotate_back(geom_xmat, t, geom, x, y, z):
 @numba.njit(**_COMPILE)
 def _unproven_geoms(
     geom_xpos, geom_xmat, pairs, threshold, sphere_bound, kind, size, box_centre, box_half, vert_start, vert_count,
-    verts, neighbour_start, neighbours, max_steps, retry_steps, rbound, geoms, frame_geom, axis_local, warm, support_a,
+    verts, neighbour_start, neighbours, climb_start, max_steps, retry_steps, rbound, geoms, frame_geom, axis_local, warm, support_a,
     failures, travel, proven_base, last_pos, last_rot, frames_seen, unproven, simplex,
 ):
     """The screen over frames in order (see the module notes): marks in ``unproven`` ``(T, ngeom)``
@@ -437,21 +502,21 @@ def _unproven_geoms(
                         separated = True  # b's bounding box already lies beyond a along the axis
                         break
                     bx, by, bz, warm[p, 1] = _world_support(
-                        geom_xpos, geom_xmat, t, b, -ux, -uy, -uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm[p, 1]
+                        geom_xpos, geom_xmat, t, b, -ux, -uy, -uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, climb_start, warm[p, 1]
                     )
                     gap = ux * bx + uy * by + uz * bz - top_a
                     if gap > threshold[p]:
                         separated = True
                         break
                     ax, ay, az, warm[p, 0] = _world_support(
-                        geom_xpos, geom_xmat, t, a, ux, uy, uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm[p, 0]
+                        geom_xpos, geom_xmat, t, a, ux, uy, uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, climb_start, warm[p, 0]
                     )
                 else:
                     ax, ay, az, warm[p, 0] = _world_support(
-                        geom_xpos, geom_xmat, t, a, ux, uy, uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm[p, 0]
+                        geom_xpos, geom_xmat, t, a, ux, uy, uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, climb_start, warm[p, 0]
                     )
                     bx, by, bz, warm[p, 1] = _world_support(
-                        geom_xpos, geom_xmat, t, b, -ux, -uy, -uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, warm[p, 1]
+                        geom_xpos, geom_xmat, t, b, -ux, -uy, -uz, kind, size, vert_start, vert_count, verts, neighbour_start, neighbours, climb_start, warm[p, 1]
                     )
                     gap = ux * (bx - ax) + uy * (by - ay) + uz * (bz - az)
                     if gap > threshold[p]:
