@@ -154,8 +154,9 @@ def quat_difference_rotvec(quat_a: np.ndarray, quat_b: np.ndarray) -> np.ndarray
     null = sin_half < 1e-15  # MuJoCo's mjMINVAL
     inverse = 1 / np.where(null, 1.0, sin_half)
     axis = np.stack([np.where(null, 1.0, x * inverse), np.where(null, 0.0, y * inverse), np.where(null, 0.0, z * inverse)], axis=-1)
-    # the C library's atan2, which MuJoCo calls (numpy's vectorised loop may differ in the last bit)
-    angle = 2 * np.array([math.atan2(s, c) for s, c in zip(sin_half.ravel().tolist(), w.ravel().tolist(), strict=True)]).reshape(w.shape)
+    from crossbfm.libm import atan2  # the C library's, which MuJoCo calls (imports numba: only where it is used)
+
+    angle = 2 * atan2(sin_half, w)
     angle = np.where(angle > math.pi, angle - 2 * math.pi, angle)
     return axis * angle[..., None]
 
