@@ -33,6 +33,23 @@ WARM_UP_FRAMES = 3
 """retarget.py's: frames retargeted untimed per robot and method first."""
 
 
+def warm_contact_loop(robot) -> None:
+    """Load the post-IK pass's compiled self-contact loop (numba, from its on-disk cache) untimed,
+    with one ``mj_collision`` of the model's reference pose. The warm-up frames have no self-contact,
+    so without this the first clip that has one paid the load (about 9 ms on G1, 0.5 µs a frame
+    over the benchmark's four clips): a once-a-process cost, like the imports the warm-up keeps
+    out. Checkouts from before that loop (e.g. a575c5a) have nothing to load."""
+    try:
+        from crossbfm.robots.mujoco_frames import contact_counts
+    except ImportError:
+        return
+    import mujoco
+    import numpy as np
+
+    model = robot.model
+    contact_counts(model, mujoco.MjData(model), model.qpos0[None], np.zeros(1, np.int64), np.ones((1, model.ngeom), np.bool_))
+
+
 def main(spec_path: str, out_path: str) -> int:
     spec = json.loads(Path(spec_path).read_text())
     shared = shared_dir()
@@ -53,6 +70,7 @@ def main(spec_path: str, out_path: str) -> int:
         for method, ik_settings in settings.items():
             # untimed, as in retarget.py: the process's one-time imports and caches
             retarget_clip(humans[0].slice_frames(0, WARM_UP_FRAMES), robot, backend=spec["methods"][method]["backend"], settings=ik_settings)
+            warm_contact_loop(robot)
             frames = ik_cpu_s = total_cpu_s = post_ik_cpu_s = 0.0
             for human in humans:
                 started_cpu = time.process_time()

@@ -67,6 +67,9 @@ from crossbfm.robots.model import RobotModel
 from crossbfm.robots.resolve import robot_spec
 from crossbfm.rotations import matrix_to_quat
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _retarget_baseline import warm_contact_loop  # noqa: E402 (this folder's module)
+
 CLIPS = ("dance1_subject1", "walk4_subject1", "fallAndGetUp1_subject1", "obstacles1_subject1")
 ROBOTS = ("g1", "t1", "n1")
 NO_FEET = TargetSettings(foot_clearance=False, stance_foot_lock=False)
@@ -82,8 +85,9 @@ METHODS: dict[str, tuple[str, IKSettings, TargetSettings]] = {
 }
 """Method: (backend, IK settings, target settings)."""
 WARM_UP_FRAMES = 3
-"""Each robot and method first retargets this many frames untimed: the one-time imports and caches
-of a process (placo, a backend's module) are not counted against the first clip."""
+"""Each robot and method first retargets this many frames untimed, and loads the self-contact
+loop (:func:`_retarget_baseline.warm_contact_loop`): the one-time imports and caches of a process
+(placo, a backend's module, compiled loops) are not counted against the first clip."""
 COLUMNS = (
     ("fps", "frames/s", "{:.0f}"),
     ("fps_end_to_end", "e2e f/s", "{:.0f}"),
@@ -321,6 +325,7 @@ def main(argv: list[str] | None = None) -> int:
         warm_up = next(iter(humans.values())).slice_frames(0, WARM_UP_FRAMES)
         for method in args.methods:
             run_one(method, robot, warm_up, None)
+        warm_contact_loop(robot)
         for clip, human in humans.items():
             ref_path = shared / "data" / "g1_reference" / f"{clip}.csv"
             reference = read_reference_csv(ref_path, robot.model.nq) if robot_name == "g1" and ref_path.is_file() else None
