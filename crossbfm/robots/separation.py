@@ -71,8 +71,8 @@ _FULL_SEARCH_EVERY = 8
 
 CLIMB_CELLS = 8
 """Cells along each edge of a cube face in the climb-start map (6 x 8 x 8 directions a mesh):
-on G1's retargeted clips the screen takes 0.8x the time of warm starts alone; 4 or 16 cells
-a face do no better."""
+on G1's retargeted clips the screen takes 0.85x the time of warm starts alone; 4, 16 or 32
+cells a face (0.81-0.86x) are the same within the 2-core machine's noise."""
 
 # The compiled functions run without numba's reference counting (``_nrt=False``, so they allocate
 # nothing): with it, every array handed to an inlined support function was counted up and down
