@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from crossbfm.retarget.slip import (
+    has_collision_geometry,
     human_foot_slip_m_s,
     human_toe_slip_m_s,
     lowest_material_points_w,
@@ -150,3 +151,26 @@ def test_each_shapes_lowest_point_is_on_the_floor_at_its_distance_and_followed_a
         local_later = np.einsum("tgji,tgj->tgi", rot[1:, geoms], later[:, None] - geom_xpos[1:, geoms])
         holder = np.argmin(np.abs(np.linalg.norm(local_now - local_later, axis=-1)), axis=1)
         np.testing.assert_allclose(local_later[np.arange(frames - 1), holder], local_now[np.arange(frames - 1), holder], atol=1e-12)
+
+
+def test_a_foot_whose_only_geom_is_a_height_field_has_no_lowest_point_and_is_left_out():
+    xml = """<mujoco><asset><hfield name="pad" nrow="3" ncol="3" size="0.1 0.1 0.02 0.01"/></asset>
+      <worldbody>
+        <body name="pad_foot"><freejoint/><geom type="hfield" hfield="pad"/></body>
+        <body name="box_foot" pos="1 0 0"><freejoint/><geom type="box" size="0.1 0.05 0.02"/></body>
+      </worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    geometry = CollisionGeometry(model)
+    assert not has_collision_geometry(geometry, 1) and has_collision_geometry(geometry, 2)
+    with pytest.raises(ValueError, match="no collision geom with a lowest point"):
+        lowest_material_points_w(geometry, np.zeros((2, model.ngeom, 3)), np.tile(np.eye(3).ravel(), (2, model.ngeom, 1)), 1)
+    # both feet asked for: the height-field foot is left out, the box foot still slides at its speed
+    data = mujoco.MjData(model)
+    speed, frames = 0.5, 10
+    geom_xpos, geom_xmat, body_xpos = np.empty((frames, model.ngeom, 3)), np.empty((frames, model.ngeom, 9)), np.empty((frames, model.nbody, 3))
+    for t in range(frames):
+        data.qpos[:] = [0, 0, 0.3, 1, 0, 0, 0, 1 + speed * DT_S * t, 0, 0.02, 1, 0, 0, 0]
+        mujoco.mj_kinematics(model, data)
+        geom_xpos[t], geom_xmat[t], body_xpos[t] = data.geom_xpos, data.geom_xmat, data.xpos
+    slip = robot_foot_slip_m_s(geometry, geom_xpos, geom_xmat, body_xpos, [1, 2], np.zeros(frames), DT_S)
+    assert slip["foot_slip_contact_point_m_s"] == pytest.approx(speed)

@@ -46,11 +46,17 @@ def lowest_local_points(geometry: CollisionGeometry, k: int, row: np.ndarray) ->
 
 
 _SUPPORTED = (_SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _MESH)
+"""Geom types with a lowest point: MuJoCo's primitives and meshes (not planes, height fields or SDFs)."""
+
+
+def lowest_point_geoms(geometry: CollisionGeometry, body: int) -> np.ndarray:
+    """Indices into ``geometry.geom_ids`` of ``body``'s collision geoms with a lowest point (:data:`_SUPPORTED`)."""
+    return np.flatnonzero((geometry.geom_body == body) & np.isin(geometry.types, _SUPPORTED))
 
 
 def has_collision_geometry(geometry: CollisionGeometry, body: int) -> bool:
-    """Whether ``body`` has a collision geom with a lowest point (not a plane)."""
-    return any(geometry.geom_body[k] == body and geometry.types[k] != 0 for k in range(len(geometry.geom_ids)))
+    """Whether ``body`` has a collision geom with a lowest point (:func:`lowest_point_geoms`)."""
+    return bool(lowest_point_geoms(geometry, body).size)
 
 
 def lowest_material_points_w(
@@ -67,7 +73,7 @@ def lowest_material_points_w(
     """
     from crossbfm.robots.pose_loops import lowest_material_points_frames  # imports numba: only where it is used
 
-    ks = np.array([k for k in range(len(geometry.geom_ids)) if geometry.geom_body[k] == body and geometry.types[k] in _SUPPORTED], np.int64)
+    ks = lowest_point_geoms(geometry, body)
     if not ks.size:
         raise ValueError(f"body {body} has no collision geom with a lowest point (see has_collision_geometry)")
     num_frames = len(geom_xpos)
