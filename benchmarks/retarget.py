@@ -29,10 +29,10 @@ the IK's (issue #18's target: <= 15 %), "contacts/IK %" the part of it that is t
 "MuJoCo/IK %" the part of the pass that runs inside MuJoCo's own functions, which no change to the
 toolkit's code can take out while the contact counts stay ``mj_collision``'s: ``mj_kinematics`` on
 every frame and ``mj_kinematics`` + ``mj_collision`` on the frames the screen leaves, with only the
-geoms it leaves colliding (:func:`mujoco_cpu_s`). ``--baseline DIR ...`` first times the toolkit at each ``DIR`` (a checkout from before a change,
+geoms it leaves colliding (:func:`mujoco_cpu_s`). ``--baseline DIR ...`` times, robot by robot, the toolkit at each ``DIR`` (a checkout from before a change,
 its package first on ``PYTHONPATH``) by ``_retarget_baseline.py``, which uses only the APIs every
 checkout has (so the filing baseline of issues #14 and #18, a575c5a, runs): the methods with a toolkit
-backend and default target settings, at the same IK settings; then runs here and prints both speeds
+backend and default target settings, at the same IK settings; then runs here on that robot, and prints both speeds
 side by side, with the ratio issues #14 and #18's end-to-end targets need over the filing figures
 (:data:`ISSUE_TARGETS`); the quality columns are this checkout's only.
 Slip (a) is the foot body origin's, (b) the foot's lowest material point's, both while near the
@@ -305,11 +305,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="also write every figure to this file")
     parser.add_argument(
         "--baseline", type=Path, nargs="+", default=[],
-        help="checkouts of the toolkit from before a change (e.g. main and the filing baseline a575c5a): first time "
-        "each (same clips, robots, IK settings), then this one, and print the speeds side by side",
+        help="checkouts of the toolkit from before a change (e.g. main and the filing baseline a575c5a): robot by "
+        "robot, first time each (same clips, IK settings), then this one, and print the speeds side by side",
     )
     args = parser.parse_args(argv)
-    baselines = {str(checkout): _run_baseline(checkout, args) for checkout in args.baseline}
+    baselines: dict[str, dict] = {}
 
     shared = shared_dir()
     import os
@@ -321,6 +321,10 @@ def main(argv: list[str] | None = None) -> int:
         humans[clip] = human.slice_frames(0, args.frames) if args.frames else human
     results: dict[str, dict[str, dict[str, dict]]] = {}
     for robot_name in args.robots:
+        # each baseline just before this checkout on the same robot: the machine's drift within a run
+        # (up to 1.5x on the 2-core machine) falls less between the two than with every baseline first
+        for checkout in args.baseline:
+            _merge_baseline(baselines.setdefault(str(checkout), {}), _run_baseline(checkout, args, robot_name))
         robot = compile_robot(robot_name)
         warm_up = next(iter(humans.values())).slice_frames(0, WARM_UP_FRAMES)
         for method in args.methods:
@@ -380,10 +384,10 @@ machine). With ``--baseline`` at :data:`FILING_COMMIT` the target is met where t
 baseline in the same run reaches target / figure at filing (the machines differ in speed)."""
 
 
-def _run_baseline(checkout: Path, args: argparse.Namespace) -> dict:
-    """Speed of ``checkout``'s toolkit (its package first on the path) on the same robots and
-    clips, by ``_retarget_baseline.py``: the methods with a toolkit backend and default target
-    settings, each with its IK settings that differ from this checkout's defaults."""
+def _run_baseline(checkout: Path, args: argparse.Namespace, robot_name: str) -> dict:
+    """Speed of ``checkout``'s toolkit (its package first on the path) on robot ``robot_name`` and
+    the same clips, by ``_retarget_baseline.py``: the methods with a toolkit backend and default
+    target settings, each with its IK settings that differ from this checkout's defaults."""
     import dataclasses
     import os
     import subprocess
@@ -401,7 +405,7 @@ def _run_baseline(checkout: Path, args: argparse.Namespace) -> dict:
             changed = {f.name: getattr(settings, f.name) for f in dataclasses.fields(settings)
                        if getattr(settings, f.name) != getattr(defaults, f.name)}
             methods[method] = {"backend": backend, "ik_settings": changed}
-    spec = {"robots": args.robots, "clips": args.clips, "frames": args.frames, "methods": methods}
+    spec = {"robots": [robot_name], "clips": args.clips, "frames": args.frames, "methods": methods}
     with tempfile.TemporaryDirectory() as folder:
         spec_path, out = Path(folder) / "spec.json", Path(folder) / "baseline.json"
         spec_path.write_text(json.dumps(spec))
@@ -413,6 +417,13 @@ def _run_baseline(checkout: Path, args: argparse.Namespace) -> dict:
     commit = subprocess.run(["git", "-C", str(checkout), "rev-parse", "HEAD"], capture_output=True, text=True)
     baseline["commit"] = commit.stdout.strip() if commit.returncode == 0 else "unknown"
     return baseline
+
+
+def _merge_baseline(into: dict, robot_baseline: dict) -> None:
+    """Add one robot's :func:`_run_baseline` result to a checkout's (``summary`` per robot, ``not_run``, ``commit``)."""
+    into.setdefault("summary", {}).update(robot_baseline["summary"])
+    into.setdefault("not_run", {}).update(robot_baseline["not_run"])
+    into["commit"] = robot_baseline["commit"]
 
 
 def _print_against_baseline(baseline: dict, summary: dict, checkout: str) -> None:
