@@ -67,10 +67,10 @@ def main(spec_path: str, out_path: str) -> int:
     summary: dict[str, dict[str, dict]] = {}
     for robot_name in spec["robots"]:
         robot = compile_robot(robot_name)
+        warm_contact_loop(robot)  # once a robot, as in retarget.py: it does not depend on the method
         for method, ik_settings in settings.items():
             # untimed, as in retarget.py: the process's one-time imports and caches
             retarget_clip(humans[0].slice_frames(0, WARM_UP_FRAMES), robot, backend=spec["methods"][method]["backend"], settings=ik_settings)
-            warm_contact_loop(robot)
             frames = ik_cpu_s = total_cpu_s = post_ik_cpu_s = 0.0
             for human in humans:
                 started_cpu = time.process_time()
