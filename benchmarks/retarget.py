@@ -249,18 +249,19 @@ def self_contact_cpu_s(robot: RobotModel, qpos: np.ndarray) -> float:
 
 def mujoco_cpu_s(robot: RobotModel, qpos: np.ndarray) -> float:
     """CPU time [s] of the MuJoCo calls the post-IK pass makes on ``qpos`` ``(T, nq)``, run again
-    alone: ``mj_kinematics`` on every frame (its poses copied out) and, on the frames the
+    alone on the robot's measuring model: ``mj_kinematics`` on every frame (its poses copied out) and, on the frames the
     separation screen leaves, ``mj_kinematics`` + ``mj_collision`` with the geoms it leaves."""
     import mujoco
 
     from crossbfm.retarget.poses import POSE_FIELDS, self_contact_counts
     from crossbfm.robots.mujoco_frames import kinematics_frames
 
-    data = mujoco.MjData(robot.model)
+    model = robot.measuring.model
+    data = mujoco.MjData(model)
     started = time.process_time()
-    poses = kinematics_frames(robot.model, data, qpos, POSE_FIELDS)
+    poses = kinematics_frames(model, data, qpos, POSE_FIELDS)
     kinematics = time.process_time() - started
-    screen = robot.separation
+    screen = robot.measuring.separation
     unproven = screen.unproven_geoms(poses["geom_xpos"], poses["geom_xmat"]) if screen is not None else None
     started = time.process_time()
     self_contact_counts(robot, data, qpos, unproven)

@@ -55,8 +55,12 @@ def test_post_ik_pass_matches_the_per_frame_computation(getting_up):
     assert reference["self_contacts"].sum() > 0, "the clip must make the robot touch itself for this test to mean anything"
     poses = clip_poses(robot, qpos)
     np.testing.assert_array_equal(poses.self_contacts, reference["self_contacts"])
-    np.testing.assert_array_equal(poses.geom_xpos, reference["geom_xpos"])
-    np.testing.assert_array_equal(poses.geom_xmat, reference["geom_xmat"])
+    # on the measuring model: the collision geoms, each with the full model's pose
+    geoms = robot.measuring.geom_ids
+    assert len(geoms) < robot.model.ngeom
+    np.testing.assert_array_equal(poses.geom_xpos, reference["geom_xpos"][:, geoms])
+    np.testing.assert_array_equal(poses.geom_xmat, reference["geom_xmat"][:, geoms])
+    np.testing.assert_array_equal(poses.body_xpos, reference["body_xpos"])
     present = robot.key_present
     key = poses.points_w(robot.key_body_ids[present], robot.key_offsets_m[present])
     np.testing.assert_allclose(key, reference["key_pos"][:, present], rtol=0, atol=1e-12)
@@ -65,7 +69,7 @@ def test_post_ik_pass_matches_the_per_frame_computation(getting_up):
     np.testing.assert_allclose(result.motion.key_body_pos_w[:, present], reference["key_pos"][:, present], atol=1e-12)
     feet = [int(b) for b in robot.key_body_ids[[1, 5]]]
     on_floor = np.zeros(len(qpos))  # the output motion stands on the floor
-    slip = robot_foot_slip_m_s(robot.collision, poses.geom_xpos, poses.geom_xmat, poses.body_xpos, feet, on_floor, human.dt_s)
+    slip = robot_foot_slip_m_s(robot.measuring.collision, poses.geom_xpos, poses.geom_xmat, poses.body_xpos, feet, on_floor, human.dt_s)
     assert slip == robot_foot_slip_m_s(
         robot.collision, reference["geom_xpos"], reference["geom_xmat"], reference["body_xpos"], feet, on_floor, human.dt_s
     )
@@ -85,10 +89,11 @@ def test_measures_block_by_block_are_the_measures_of_the_whole_clips_poses(getti
     assert poses.self_contacts.sum() > 0
     np.testing.assert_array_equal(measured.self_contacts, poses.self_contacts)
     assert measured.points_w.tobytes() == poses.points_w(robot.key_body_ids[present], robot.key_offsets_m[present]).tobytes()
-    assert measured.lowest_z_m.tobytes() == robot.collision.lowest_point_z(poses.geom_xpos, poses.geom_xmat).tobytes()
+    geometry = robot.measuring.collision
+    assert measured.lowest_z_m.tobytes() == geometry.lowest_point_z(poses.geom_xpos, poses.geom_xmat).tobytes()
     assert len(measured.feet) == 2
     for body, foot in zip(feet, measured.feet, strict=True):
-        whole = FootTrack.of(robot.collision, poses.geom_xpos, poses.geom_xmat, poses.body_xpos, body)
+        whole = FootTrack.of(geometry, poses.geom_xpos, poses.geom_xmat, poses.body_xpos, body)
         for name in ("origin_xy_m", "lowest_now_w", "lowest_later_w"):
             assert getattr(foot, name).tobytes() == getattr(whole, name).tobytes(), name
 

@@ -64,7 +64,7 @@ def smooth_random_motion(robot, num_frames: int, seed: int, amplitude: float = 0
 
 def proven_free(robot, qpos: np.ndarray) -> np.ndarray:
     poses = clip_poses(robot, qpos, self_contacts=False)
-    return ~robot.separation.unproven_geoms(poses.geom_xpos, poses.geom_xmat).any(axis=1)
+    return ~robot.measuring.separation.unproven_geoms(poses.geom_xpos, poses.geom_xmat).any(axis=1)
 
 
 def test_hull_supports_climb_to_the_maximum_over_every_mesh_vertex():
@@ -185,7 +185,7 @@ def test_a_clip_screened_block_by_block_gives_the_whole_clips_answer():
     robot = compile_robot("g1")
     qpos = smooth_random_motion(robot, 300, seed=7)
     poses = clip_poses(robot, qpos, self_contacts=False)
-    screen = robot.separation
+    screen = robot.measuring.separation
     whole = screen.unproven_geoms(poses.geom_xpos, poses.geom_xmat)
     assert whole.any(axis=1).mean() > 0.1 and not whole.all(), "frames proven and frames left to MuJoCo"
     state = screen.start()

@@ -5,6 +5,10 @@ One ``mj_kinematics`` per frame, each pose array copied out, in one compiled loo
 lowest points, self-contacts, the feet's tracks for slip) take the poses block by block
 (:func:`measure_frames`); :func:`clip_poses` gives a whole clip's poses.
 
+Both run on the robot's measuring model (:mod:`crossbfm.robots.measuring`): its geoms are the
+collision geometry alone, so the poses are those of the collision geoms (ids of
+``robot.measuring.model``), at 1.13x the speed on G1.
+
 Self-contacts are MuJoCo's ``ncon`` after ``mj_collision``. The robot's separating-plane screen
 (:mod:`crossbfm.robots.separation`) first proves geom pairs apart from the poses of all frames
 (G1 walking: 97 % of frames wholly, in about 6 µs a frame, against 30-50 µs for
@@ -36,11 +40,12 @@ from crossbfm.robots.model import RobotModel
 
 @dataclass(frozen=True)
 class ClipPoses:
-    """MuJoCo kinematics of ``T`` frames (world frame, before any ground shift).
+    """MuJoCo kinematics of ``T`` frames (world frame, before any ground shift) on a robot's measuring
+    model (:attr:`RobotModel.measuring`).
 
     Attributes:
         body_xpos: ``(T, nbody, 3)`` body origins [m]; ``body_xmat`` ``(T, nbody, 9)``.
-        geom_xpos: ``(T, ngeom, 3)`` geom origins [m]; ``geom_xmat`` ``(T, ngeom, 9)``.
+        geom_xpos: ``(T, ngeom, 3)`` origins [m] of the measuring model's geoms; ``geom_xmat`` ``(T, ngeom, 9)``.
         self_contacts: ``(T,)`` contacts per frame (``ncon`` after ``mj_collision``), or ``None``.
     """
 
@@ -67,12 +72,12 @@ _OWN_COLLISION_MODELS_LOCK = threading.Lock()
 
 @contextlib.contextmanager
 def own_collision_model(robot: RobotModel) -> Iterator[object]:
-    """A copy of the robot's ``MjModel`` whose collision bits the contact count edits, one user at a time:
-    the robot's own model stays as it is for anything else using it (made once per robot and
-    process, ~0.1 s on G1)."""
+    """A copy of the robot's measuring model whose collision bits the contact count edits, one user at
+    a time: the measuring model stays as it is for anything else using it (made once per robot and
+    process)."""
     with _OWN_COLLISION_MODELS_LOCK:
         if robot not in _OWN_COLLISION_MODELS:
-            _OWN_COLLISION_MODELS[robot] = (copy.copy(robot.model), threading.Lock())
+            _OWN_COLLISION_MODELS[robot] = (copy.copy(robot.measuring.model), threading.Lock())
         model, lock = _OWN_COLLISION_MODELS[robot]
     with lock:
         yield model
@@ -95,11 +100,12 @@ def clip_poses(robot: RobotModel, qpos: np.ndarray, *, self_contacts: bool = Tru
 
     from crossbfm.robots.mujoco_frames import kinematics_frames  # imports numba: only where it is used
 
-    data = mujoco.MjData(robot.model)
-    body_xpos, body_xmat, geom_xpos, geom_xmat = kinematics_frames(robot.model, data, qpos, POSE_FIELDS).values()
+    model = robot.measuring.model
+    data = mujoco.MjData(model)
+    body_xpos, body_xmat, geom_xpos, geom_xmat = kinematics_frames(model, data, qpos, POSE_FIELDS).values()
     contacts = None
     if self_contacts:
-        screen = robot.separation
+        screen = robot.measuring.separation
         unproven = screen.unproven_geoms(geom_xpos, geom_xmat) if screen is not None else None
         contacts = self_contact_counts(robot, data, qpos, unproven)
     return ClipPoses(body_xpos, body_xmat, geom_xpos, geom_xmat, contacts)
@@ -143,7 +149,7 @@ def measure_frames(
 
     from crossbfm.robots.mujoco_frames import kinematics_frames  # imports numba: only where it is used
 
-    model, geometry, screen = robot.model, robot.collision, robot.separation
+    model, geometry, screen = robot.measuring.model, robot.measuring.collision, robot.measuring.separation
     data = mujoco.MjData(model)
     num_frames = len(qpos)
     points_w = np.empty((num_frames, len(point_bodies), 3))
@@ -181,7 +187,8 @@ def self_contact_counts(robot: RobotModel, data, qpos: np.ndarray, unproven: np.
     from crossbfm.robots.mujoco_frames import contact_counts
 
     if unproven is None:
-        with bounding_volume_marks_off(robot.model):
-            return contact_counts(robot.model, data, qpos, np.arange(len(qpos)))
+        model = robot.measuring.model
+        with bounding_volume_marks_off(model):
+            return contact_counts(model, data, qpos, np.arange(len(qpos)))
     with own_collision_model(robot) as partial, bounding_volume_marks_off(partial):
         return contact_counts(partial, data, qpos, np.flatnonzero(unproven.any(axis=1)), unproven)

@@ -186,8 +186,9 @@ def motion_foot_slip_m_s(robot: RobotModel, qpos: np.ndarray, dt_s: float, lowes
     from crossbfm.retarget.poses import clip_poses
 
     poses = clip_poses(robot, qpos, self_contacts=False)
+    geometry = robot.measuring.collision  # the geometry of clip_poses' geoms
     shift = np.zeros(len(qpos))
     if lowest_point_m is not None:
-        shift = lowest_point_m - robot.collision.lowest_point_z(poses.geom_xpos, poses.geom_xmat)
+        shift = lowest_point_m - geometry.lowest_point_z(poses.geom_xpos, poses.geom_xmat)
     feet = [int(b) for b in robot.key_body_ids[[1, 5]] if b >= 0]
-    return robot_foot_slip_m_s(robot.collision, poses.geom_xpos, poses.geom_xmat, poses.body_xpos, feet, shift, dt_s)
+    return robot_foot_slip_m_s(geometry, poses.geom_xpos, poses.geom_xmat, poses.body_xpos, feet, shift, dt_s)

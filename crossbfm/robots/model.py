@@ -22,7 +22,7 @@ from crossbfm.robots.geometry import CollisionGeometry
 from crossbfm.robots.slots import SLOT_INDEX, slot_axis
 
 if TYPE_CHECKING:
-    from crossbfm.robots.separation import SeparationScreen
+    from crossbfm.robots.measuring import MeasuringModel
 
 _AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
 
@@ -74,11 +74,12 @@ class RobotModel:
         return self.config.name
 
     @cached_property
-    def separation(self) -> SeparationScreen | None:
-        """Separating-plane screen of the model's self-contacts (built on first use), or ``None``."""
-        from crossbfm.robots.separation import SeparationScreen  # imports numba: only where it is used
+    def measuring(self) -> MeasuringModel:
+        """The model with only the geoms the retargeter's measures read (built on first use, see
+        :mod:`crossbfm.robots.measuring`)."""
+        from crossbfm.robots.measuring import measuring_model
 
-        return SeparationScreen.of_model(self.model)
+        return measuring_model(self)
 
     def body_id(self, name: str) -> int:
         import mujoco
