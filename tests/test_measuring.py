@@ -67,7 +67,9 @@ def test_the_measuring_model_places_and_collides_as_the_robots_own(name, request
     robot = compile_robot(name)
     measuring = robot.measuring
     model = robot.model
-    visual_only = ((model.geom_contype == 0) & (model.geom_conaffinity == 0)) & ~np.isin(np.arange(model.ngeom), robot.collision.geom_ids)
+    visual_only = ((model.geom_contype == 0) & (model.geom_conaffinity == 0)) & ~np.isin(
+        np.arange(model.ngeom), robot.collision.geom_ids
+    )
     np.testing.assert_array_equal(measuring.geom_ids, np.flatnonzero(~visual_only))
     assert measuring.model.ngeom < model.ngeom, "every shipped robot has visual geoms to leave out"
     np.testing.assert_array_equal(measuring.geom_ids[measuring.collision.geom_ids], robot.collision.geom_ids)
@@ -113,7 +115,9 @@ mass is in a visual geom (left out, it would leave the body massless)."""
 
 def test_an_odd_model_keeps_its_collision_geoms_and_their_poses():
     model = mujoco.MjModel.from_xml_string(ODD_XML)
-    measuring = without_unmeasured_geoms(mujoco.MjSpec.from_string(ODD_XML), model, CollisionGeometry(model), "odd model")
+    measuring = without_unmeasured_geoms(
+        mujoco.MjSpec.from_string(ODD_XML), model, CollisionGeometry(model), "odd model"
+    )
     names = [measuring.model.geom(g).name for g in range(measuring.model.ngeom)]
     assert names == ["floor", "trunk_collision", "arm_collision", "hand_visual", "light_collision"]
     np.testing.assert_array_equal(measuring.geom_ids, [model.geom(n).id for n in names])
