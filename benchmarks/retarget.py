@@ -248,21 +248,21 @@ def self_contact_cpu_s(robot: RobotModel, qpos: np.ndarray) -> float:
 
 
 def mujoco_cpu_s(robot: RobotModel, qpos: np.ndarray) -> float:
-    """CPU time [s] of the MuJoCo calls the post-IK pass makes on ``qpos`` ``(T, nq)``, run again
-    alone on the robot's measuring model: ``mj_kinematics`` on every frame (its poses copied out) and, on the frames the
-    separation screen leaves, ``mj_kinematics`` + ``mj_collision`` with the geoms it leaves."""
+    """CPU time [s] of MuJoCo's computations in the post-IK pass on ``qpos`` ``(T, nq)``, run again
+    alone on the robot's measuring model: the kinematics of every frame (compiled, or
+    ``mj_kinematics`` with its poses copied out: :func:`~crossbfm.retarget.poses.measured_poses`)
+    and, on the frames the separation screen leaves, ``mj_kinematics`` + ``mj_collision`` with the
+    geoms it leaves."""
     import mujoco
 
-    from crossbfm.retarget.poses import POSE_FIELDS, self_contact_counts
-    from crossbfm.robots.mujoco_frames import kinematics_frames
+    from crossbfm.retarget.poses import measured_poses, self_contact_counts
 
-    model = robot.measuring.model
-    data = mujoco.MjData(model)
+    data = mujoco.MjData(robot.measuring.model)
     started = time.process_time()
-    poses = kinematics_frames(model, data, qpos, POSE_FIELDS)
+    poses = measured_poses(robot, data, qpos)
     kinematics = time.process_time() - started
     screen = robot.measuring.separation
-    unproven = screen.unproven_geoms(poses["geom_xpos"], poses["geom_xmat"]) if screen is not None else None
+    unproven = screen.unproven_geoms(poses.geom_xpos, poses.geom_xmat) if screen is not None else None
     started = time.process_time()
     self_contact_counts(robot, data, qpos, unproven)
     return kinematics + time.process_time() - started

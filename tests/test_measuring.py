@@ -10,6 +10,7 @@ import pytest
 
 from crossbfm.retarget.poses import bounding_volume_marks_off
 from crossbfm.robots import compile_robot
+from crossbfm.robots.compiled_kinematics import random_configurations
 from crossbfm.robots.geometry import CollisionGeometry
 from crossbfm.robots.measuring import without_unmeasured_geoms
 from crossbfm.robots.mujoco_frames import kinematics_frames
@@ -17,23 +18,6 @@ from crossbfm.robots.resolve import ROBOT_PATH_ENV
 from crossbfm.robots.separation import collidable_pairs
 
 FIELDS = ("xpos", "xmat", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat")
-
-
-def random_configurations(model, num_frames: int, seed: int) -> np.ndarray:
-    """``(T, nq)``: the reference pose with every hinge uniform in its range (or within pi) and the
-    free joint's position and orientation random."""
-    rng = np.random.default_rng(seed)
-    qpos = np.tile(model.qpos0, (num_frames, 1))
-    for joint in range(model.njnt):
-        adr = model.jnt_qposadr[joint]
-        if model.jnt_type[joint] == mujoco.mjtJoint.mjJNT_HINGE:
-            low, high = model.jnt_range[joint] if model.jnt_limited[joint] else (-np.pi, np.pi)
-            qpos[:, adr] = rng.uniform(low, high, num_frames)
-        elif model.jnt_type[joint] == mujoco.mjtJoint.mjJNT_FREE:
-            qpos[:, adr : adr + 3] = rng.uniform(-1.0, 1.0, (num_frames, 3))
-            quat = rng.normal(size=(num_frames, 4))
-            qpos[:, adr + 3 : adr + 7] = quat / np.linalg.norm(quat, axis=1, keepdims=True)
-    return qpos
 
 
 def contacts(model, qpos: np.ndarray) -> list[list[tuple[int, int]]]:
@@ -73,7 +57,7 @@ def test_the_measuring_model_places_and_collides_as_the_robots_own(name, request
     np.testing.assert_array_equal(measuring.geom_ids, np.flatnonzero(~visual_only))
     assert measuring.model.ngeom < model.ngeom, "every shipped robot has visual geoms to leave out"
     np.testing.assert_array_equal(measuring.geom_ids[measuring.collision.geom_ids], robot.collision.geom_ids)
-    qpos = random_configurations(model, 200, seed=len(name))
+    qpos = random_configurations(model, np.random.default_rng(len(name)), 200)
     assert_places_as_the_full_model(model, measuring, qpos)
     expected = contacts(model, qpos)
     if len(collidable_pairs(model)):  # not Apollo: MuJoCo's filters pair none of its geoms
@@ -121,7 +105,7 @@ def test_an_odd_model_keeps_its_collision_geoms_and_their_poses():
     names = [measuring.model.geom(g).name for g in range(measuring.model.ngeom)]
     assert names == ["floor", "trunk_collision", "arm_collision", "hand_visual", "light_collision"]
     np.testing.assert_array_equal(measuring.geom_ids, [model.geom(n).id for n in names])
-    qpos = random_configurations(model, 100, seed=1)
+    qpos = random_configurations(model, np.random.default_rng(1), 100)
     assert_places_as_the_full_model(model, measuring, qpos)
     assert contacts(measuring.model, qpos) == contacts(model, qpos)
 

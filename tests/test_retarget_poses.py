@@ -98,6 +98,23 @@ def test_measures_block_by_block_are_the_measures_of_the_whole_clips_poses(getti
             assert getattr(foot, name).tobytes() == getattr(whole, name).tobytes(), name
 
 
+def test_the_pass_on_mujocos_own_kinematics_gives_the_same_bits(getting_up, monkeypatch):
+    """Where the compiled kinematics is refused, ``mj_kinematics`` places the frames: the same measures."""
+    robot, _, result = getting_up
+    qpos = result.motion.qpos
+    present = robot.key_present
+    feet = [int(b) for b in robot.key_body_ids[[1, 5]]]
+    assert robot.measuring.kinematics is not None
+    compiled = measure_frames(robot, qpos, robot.key_body_ids[present], robot.key_offsets_m[present], feet)
+    monkeypatch.setitem(robot.measuring.__dict__, "kinematics", None)
+    own = measure_frames(robot, qpos, robot.key_body_ids[present], robot.key_offsets_m[present], feet)
+    for name in ("points_w", "lowest_z_m", "self_contacts"):
+        assert getattr(own, name).tobytes() == getattr(compiled, name).tobytes(), name
+    for ours, theirs in zip(own.feet, compiled.feet, strict=True):
+        for name in ("origin_xy_m", "lowest_now_w", "lowest_later_w"):
+            assert getattr(ours, name).tobytes() == getattr(theirs, name).tobytes(), name
+
+
 def test_viewer_marks_are_restored_and_change_no_contact(getting_up):
     robot, _, result = getting_up
     model = robot.model

@@ -1,7 +1,9 @@
 """The post-IK pass: body and geom poses of every frame of a retargeted clip, and its self-contacts.
 
-One ``mj_kinematics`` per frame, each pose array copied out, in one compiled loop
-(:func:`crossbfm.robots.mujoco_frames.kinematics_frames`). The retargeter's measures (key bodies,
+The poses are MuJoCo's kinematics of every frame, compiled (:func:`measured_poses`:
+:mod:`crossbfm.robots.compiled_kinematics`, bit for bit ``mj_kinematics``' poses; where that
+cannot be had, ``mj_kinematics`` itself in a compiled frame loop,
+:func:`crossbfm.robots.mujoco_frames.kinematics_frames`). The retargeter's measures (key bodies,
 lowest points, self-contacts, the feet's tracks for slip) take the poses block by block
 (:func:`measure_frames`); :func:`clip_poses` gives a whole clip's poses.
 
@@ -30,7 +32,7 @@ import copy
 import threading
 import weakref
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -98,17 +100,25 @@ def clip_poses(robot: RobotModel, qpos: np.ndarray, *, self_contacts: bool = Tru
     """Kinematics of ``qpos`` ``(T, nq)`` and, if ``self_contacts``, MuJoCo's contact count per frame."""
     import mujoco
 
+    data = mujoco.MjData(robot.measuring.model)
+    poses = measured_poses(robot, data, qpos)
+    if not self_contacts:
+        return poses
+    screen = robot.measuring.separation
+    unproven = screen.unproven_geoms(poses.geom_xpos, poses.geom_xmat) if screen is not None else None
+    return replace(poses, self_contacts=self_contact_counts(robot, data, qpos, unproven))
+
+
+def measured_poses(robot: RobotModel, data, qpos: np.ndarray) -> ClipPoses:
+    """The poses of ``qpos`` ``(T, nq)`` on the robot's measuring model, without self-contacts: the
+    compiled kinematics (:attr:`~crossbfm.robots.measuring.MeasuringModel.kinematics`), or ``mj_kinematics`` on ``data``
+    where there is none."""
+    tree = robot.measuring.kinematics
+    if tree is not None:
+        return ClipPoses(*tree.poses(qpos), None)
     from crossbfm.robots.mujoco_frames import kinematics_frames  # imports numba: only where it is used
 
-    model = robot.measuring.model
-    data = mujoco.MjData(model)
-    body_xpos, body_xmat, geom_xpos, geom_xmat = kinematics_frames(model, data, qpos, POSE_FIELDS).values()
-    contacts = None
-    if self_contacts:
-        screen = robot.measuring.separation
-        unproven = screen.unproven_geoms(geom_xpos, geom_xmat) if screen is not None else None
-        contacts = self_contact_counts(robot, data, qpos, unproven)
-    return ClipPoses(body_xpos, body_xmat, geom_xpos, geom_xmat, contacts)
+    return ClipPoses(*kinematics_frames(robot.measuring.model, data, qpos, POSE_FIELDS).values(), None)
 
 
 POSE_FIELDS = ("xpos", "xmat", "geom_xpos", "geom_xmat")
@@ -147,8 +157,6 @@ def measure_frames(
     as fast as one block (G1 walk 14.3 against 13.2-14.7 µs a frame, best and medians of 9)."""
     import mujoco
 
-    from crossbfm.robots.mujoco_frames import kinematics_frames  # imports numba: only where it is used
-
     model, geometry, screen = robot.measuring.model, robot.measuring.collision, robot.measuring.separation
     data = mujoco.MjData(model)
     num_frames = len(qpos)
@@ -163,7 +171,7 @@ def measure_frames(
     for start in range(0, num_frames, BLOCK_FRAMES):
         stop = min(start + BLOCK_FRAMES, num_frames)
         ahead = min(stop + 1, num_frames)  # and the next block's first frame: the feet's points one frame later
-        block = ClipPoses(*kinematics_frames(model, data, qpos[start:ahead], POSE_FIELDS).values(), None)
+        block = measured_poses(robot, data, qpos[start:ahead])
         count = stop - start
         own = ClipPoses(block.body_xpos[:count], block.body_xmat[:count], block.geom_xpos[:count], block.geom_xmat[:count], None)
         if screen is not None:

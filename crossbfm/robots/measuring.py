@@ -23,6 +23,7 @@ import numpy as np
 from crossbfm.robots.geometry import CollisionGeometry
 
 if TYPE_CHECKING:
+    from crossbfm.robots.compiled_kinematics import KinematicTree
     from crossbfm.robots.model import RobotModel
     from crossbfm.robots.separation import SeparationScreen
 
@@ -47,6 +48,14 @@ class MeasuringModel:
         from crossbfm.robots.separation import SeparationScreen  # imports numba: only where it is used
 
         return SeparationScreen.of_model(self.model)
+
+    @cached_property
+    def kinematics(self) -> KinematicTree | None:
+        """The model's poses compiled (:mod:`crossbfm.robots.compiled_kinematics`; built and checked
+        against ``mj_kinematics`` on first use), or ``None`` where they would not be MuJoCo's bit for bit."""
+        from crossbfm.robots.compiled_kinematics import KinematicTree  # imports numba: only where it is used
+
+        return KinematicTree.of_model(self.model)
 
 
 def measured_geoms(model, collision: CollisionGeometry) -> np.ndarray:
