@@ -14,7 +14,7 @@ from crossbfm.datasets.bvh import load_bvh
 from crossbfm.retarget import poses as post_ik
 from crossbfm.retarget.poses import bounding_volume_marks_off, clip_poses, measure_frames
 from crossbfm.retarget.retargeter import finite_difference_qvel, retarget_clip
-from crossbfm.retarget.slip import FootTrack, robot_foot_slip_m_s
+from crossbfm.retarget.slip import FootGeoms, FootTrack, robot_foot_slip_m_s
 from crossbfm.robots import compile_robot
 
 
@@ -93,7 +93,7 @@ def test_measures_block_by_block_are_the_measures_of_the_whole_clips_poses(getti
     assert measured.lowest_z_m.tobytes() == geometry.lowest_point_z(poses.geom_xpos, poses.geom_xmat).tobytes()
     assert len(measured.feet) == 2
     for body, foot in zip(feet, measured.feet, strict=True):
-        whole = FootTrack.of(geometry, poses.geom_xpos, poses.geom_xmat, poses.body_xpos, body)
+        whole = FootTrack.of(FootGeoms.of(geometry, body), poses.geom_xpos, poses.geom_xmat, poses.body_xpos)
         for name in ("origin_xy_m", "lowest_now_w", "lowest_later_w"):
             assert getattr(foot, name).tobytes() == getattr(whole, name).tobytes(), name
 

@@ -36,7 +36,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from crossbfm.retarget.slip import FootTrack, has_collision_geometry
+from crossbfm.retarget.slip import FootGeoms, FootTrack, has_collision_geometry
 from crossbfm.robots.model import RobotModel
 
 
@@ -164,7 +164,7 @@ def measure_frames(
     lowest_z = np.empty(num_frames)
     unproven = np.empty((num_frames, model.ngeom), np.bool_) if screen is not None else None
     state = screen.start() if screen is not None else None
-    feet = [body for body in feet if has_collision_geometry(geometry, body)]
+    feet = [FootGeoms.of(geometry, body) for body in feet if has_collision_geometry(geometry, body)]
     origin_xy = np.empty((len(feet), num_frames, 2))
     lowest_now = np.empty((len(feet), num_frames, 3))
     lowest_later = np.empty((len(feet), max(num_frames - 1, 0), 3))
@@ -178,8 +178,8 @@ def measure_frames(
             unproven[start:stop] = screen.unproven_geoms(own.geom_xpos, own.geom_xmat, state)
         lowest_z[start:stop] = geometry.lowest_point_z(own.geom_xpos, own.geom_xmat)
         points_w[start:stop] = own.points_w(point_bodies, point_offsets_m)
-        for i, body in enumerate(feet):
-            foot = FootTrack.of(geometry, block.geom_xpos, block.geom_xmat, block.body_xpos, body)
+        for i, foot_geoms in enumerate(feet):
+            foot = FootTrack.of(foot_geoms, block.geom_xpos, block.geom_xmat, block.body_xpos)
             origin_xy[i, start:stop] = foot.origin_xy_m[:count]
             lowest_now[i, start:stop] = foot.lowest_now_w[:count]
             lowest_later[i, start : ahead - 1] = foot.lowest_later_w

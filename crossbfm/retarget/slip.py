@@ -59,31 +59,62 @@ def has_collision_geometry(geometry: CollisionGeometry, body: int) -> bool:
     return bool(lowest_point_geoms(geometry, body).size)
 
 
+@dataclass(frozen=True, eq=False)
+class FootGeoms:
+    """One body's collision geoms with a lowest point (:func:`lowest_point_geoms`), as the compiled
+    loop of :meth:`lowest_material_points_w` reads them: found once, used on every block of frames.
+
+    Attributes:
+        body: the body id; geom_ids ``(G,)`` its geoms (ids of the geometry's model).
+        types, sizes: ``(G,)``, ``(G, 3)`` their kinds and sizes; vertex_start, vertex_stop ``(G,)``
+            each mesh's extreme vertices in ``vertices`` (geom frames).
+    """
+
+    body: int
+    geom_ids: np.ndarray
+    types: np.ndarray
+    sizes: np.ndarray
+    vertex_start: np.ndarray
+    vertex_stop: np.ndarray
+    vertices: np.ndarray
+
+    @classmethod
+    def of(cls, geometry: CollisionGeometry, body: int) -> FootGeoms:
+        """Body ``body``'s geoms in ``geometry``; a ``ValueError`` if it has none with a lowest point."""
+        ks = lowest_point_geoms(geometry, body)
+        if not ks.size:
+            raise ValueError(f"body {body} has no collision geom with a lowest point (see has_collision_geometry)")
+        return cls(
+            body, geometry.geom_ids[ks], geometry.types[ks], geometry.sizes[ks], geometry.vertex_start[ks],
+            geometry.vertex_start[ks + 1], geometry.vertices,
+        )  # fmt: skip
+
+    def lowest_material_points_w(self, geom_xpos: np.ndarray, geom_xmat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The body's lowest collision point on each frame and the same material point one frame later.
+
+        Args:
+            geom_xpos: ``(T, ngeom, 3)``; geom_xmat: ``(T, ngeom, 9)`` (per-frame ``data.geom_*``).
+
+        Returns:
+            ``(T, 3)`` world position of the lowest point at ``t``, and ``(T - 1, 3)`` world position
+            at ``t + 1`` of the point that was lowest at ``t``.
+        """
+        from crossbfm.robots.pose_loops import lowest_material_points_frames  # imports numba: only where it is used
+
+        num_frames = len(geom_xpos)
+        now, later = np.empty((num_frames, 3)), np.empty((max(num_frames - 1, 0), 3))
+        lowest_material_points_frames(
+            np.ascontiguousarray(geom_xpos, np.float64), np.ascontiguousarray(geom_xmat, np.float64).reshape(num_frames, -1, 3, 3),
+            self.geom_ids, self.types, self.sizes, self.vertex_start, self.vertex_stop, self.vertices, now, later,
+        )  # fmt: skip
+        return now, later
+
+
 def lowest_material_points_w(
     geometry: CollisionGeometry, geom_xpos: np.ndarray, geom_xmat: np.ndarray, body: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The lowest collision point of ``body`` on each frame and the same material point one frame later.
-
-    Args:
-        geom_xpos: ``(T, ngeom, 3)``; geom_xmat: ``(T, ngeom, 9)`` (per-frame ``data.geom_*``).
-
-    Returns:
-        ``(T, 3)`` world position of the lowest point at ``t``, and ``(T - 1, 3)`` world position
-        at ``t + 1`` of the point that was lowest at ``t``.
-    """
-    from crossbfm.robots.pose_loops import lowest_material_points_frames  # imports numba: only where it is used
-
-    ks = lowest_point_geoms(geometry, body)
-    if not ks.size:
-        raise ValueError(f"body {body} has no collision geom with a lowest point (see has_collision_geometry)")
-    num_frames = len(geom_xpos)
-    now, later = np.empty((num_frames, 3)), np.empty((max(num_frames - 1, 0), 3))
-    lowest_material_points_frames(
-        np.ascontiguousarray(geom_xpos, np.float64), np.ascontiguousarray(geom_xmat, np.float64).reshape(num_frames, -1, 3, 3),
-        geometry.geom_ids[ks], geometry.types[ks], geometry.sizes[ks], geometry.vertex_start[ks], geometry.vertex_start[ks + 1],
-        geometry.vertices, now, later,
-    )  # fmt: skip
-    return now, later
+    """:meth:`FootGeoms.lowest_material_points_w` of ``body``'s geoms in ``geometry``."""
+    return FootGeoms.of(geometry, body).lowest_material_points_w(geom_xpos, geom_xmat)
 
 
 def _mean_speed(step_xy_m: list[np.ndarray], keep: list[np.ndarray], dt_s: float) -> float:
@@ -106,10 +137,10 @@ class FootTrack:
     lowest_later_w: np.ndarray
 
     @classmethod
-    def of(cls, geometry: CollisionGeometry, geom_xpos: np.ndarray, geom_xmat: np.ndarray, body_xpos: np.ndarray, body: int) -> FootTrack:
-        """Foot ``body``'s track from per-frame poses (``(T, ngeom, 3)``, ``(T, ngeom, 9)``, ``(T, nbody, 3)``)."""
-        now, later = lowest_material_points_w(geometry, geom_xpos, geom_xmat, body)
-        return cls(body_xpos[:, body, :2], now, later)
+    def of(cls, foot: FootGeoms, geom_xpos: np.ndarray, geom_xmat: np.ndarray, body_xpos: np.ndarray) -> FootTrack:
+        """The track of ``foot`` from per-frame poses (``(T, ngeom, 3)``, ``(T, ngeom, 9)``, ``(T, nbody, 3)``)."""
+        now, later = foot.lowest_material_points_w(geom_xpos, geom_xmat)
+        return cls(body_xpos[:, foot.body, :2], now, later)
 
 
 def robot_foot_slip_m_s(
@@ -130,7 +161,11 @@ def robot_foot_slip_m_s(
         foot_bodies: body ids of the feet; those without collision geoms cannot touch the floor.
         ground_shift_m: ``(T,)`` vertical shift that puts the motion on the floor (z = 0).
     """
-    feet = [FootTrack.of(geometry, geom_xpos, geom_xmat, body_xpos, body) for body in foot_bodies if has_collision_geometry(geometry, body)]
+    feet = [
+        FootTrack.of(FootGeoms.of(geometry, body), geom_xpos, geom_xmat, body_xpos)
+        for body in foot_bodies
+        if has_collision_geometry(geometry, body)
+    ]
     return foot_slip_m_s(feet, ground_shift_m, dt_s, near_floor_m)
 
 

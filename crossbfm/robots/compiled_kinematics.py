@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from functools import cached_property
 
 import numba
 import numpy as np
@@ -96,10 +97,15 @@ class KinematicTree:
         body_xpos, body_xmat = np.empty((num_frames, num_bodies, 3)), np.empty((num_frames, num_bodies, 9))
         geom_xpos, geom_xmat = np.empty((num_frames, num_geoms, 3)), np.empty((num_frames, num_geoms, 9))
         _poses_frames(
-            qpos, *(getattr(self, f.name) for f in fields(self)), body_xpos, body_xmat,
+            qpos, *self._arrays, body_xpos, body_xmat,
             np.empty((num_bodies, 4)), np.empty((1, num_bodies, 3)), np.empty((1, num_bodies, 9)), geom_xpos, geom_xmat,
         )  # fmt: skip
         return body_xpos, body_xmat, geom_xpos, geom_xmat
+
+    @cached_property
+    def _arrays(self) -> tuple[np.ndarray, ...]:
+        """The arrays in field order, as :func:`_poses_frames` takes them (gathered once, not on every call)."""
+        return tuple(getattr(self, f.name) for f in fields(self))
 
     def _agrees_with_mujoco(self, model) -> bool:
         """Whether :meth:`poses` gives ``mj_kinematics``' poses bit for bit on ``model``'s reference

@@ -46,6 +46,7 @@ bitmasks) nothing is proven.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from functools import cached_property
 
 import numba
 import numpy as np
@@ -208,12 +209,18 @@ class SeparationScreen:
         _unproven_geoms(
             np.ascontiguousarray(geom_xpos, np.float64),
             np.ascontiguousarray(geom_xmat, np.float64).reshape(num_frames, -1, 3, 3),
-            self.pairs, self.threshold_m, self.sphere_bound_m, self.kind, self.size, self.box_centre, self.box_half,
-            self.vert_start, self.vert_count, self.verts, self.neighbour_start, self.neighbours, self.climb_start, GJK_STEPS, RETRY_STEPS,
-            self.rbound_m, self.geoms, self.travel_frame_geom, *(getattr(state, f.name) for f in fields(state)), unproven,
-            np.empty((4, 3)),
+            *self._arguments, *(getattr(state, name) for name in _STATE_FIELDS), unproven, np.empty((4, 3)),
         )  # fmt: skip
         return unproven
+
+    @cached_property
+    def _arguments(self) -> tuple:
+        """What :func:`_unproven_geoms` takes of the screen, in its order (gathered once, not on every call)."""
+        return (
+            self.pairs, self.threshold_m, self.sphere_bound_m, self.kind, self.size, self.box_centre, self.box_half,
+            self.vert_start, self.vert_count, self.verts, self.neighbour_start, self.neighbours, self.climb_start, GJK_STEPS, RETRY_STEPS,
+            self.rbound_m, self.geoms, self.travel_frame_geom,
+        )  # fmt: skip
 
     def start(self) -> ScreenState:
         """The screen's state before a clip's first frame."""
@@ -256,6 +263,10 @@ class ScreenState:
     last_pos: np.ndarray
     last_rot: np.ndarray
     frames_seen: np.ndarray
+
+
+_STATE_FIELDS = tuple(f.name for f in fields(ScreenState))
+"""The state arrays, in :func:`_unproven_geoms`' order."""
 
 
 def collidable_pairs(model) -> np.ndarray:
