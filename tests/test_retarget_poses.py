@@ -115,6 +115,23 @@ def test_the_pass_on_mujocos_own_kinematics_gives_the_same_bits(getting_up, monk
             assert getattr(ours, name).tobytes() == getattr(theirs, name).tobytes(), name
 
 
+def test_one_mjdata_per_user_is_kept_and_what_it_held_changes_nothing(getting_up):
+    robot, _, result = getting_up
+    qpos = result.motion.qpos
+    with post_ik.measuring_data(robot) as first:
+        pass
+    with post_ik.measuring_data(robot) as again, post_ik.measuring_data(robot) as other:
+        assert again is first and other is not first
+    present = robot.key_present
+    feet = [int(b) for b in robot.key_body_ids[[1, 5]]]
+    before = measure_frames(robot, qpos, robot.key_body_ids[present], robot.key_offsets_m[present], feet)
+    clip_poses(robot, qpos[::-1].copy())  # other frames, other contacts, on the same kept data
+    after = measure_frames(robot, qpos, robot.key_body_ids[present], robot.key_offsets_m[present], feet)
+    assert after.self_contacts.sum() > 0
+    for name in ("points_w", "lowest_z_m", "self_contacts"):
+        assert getattr(after, name).tobytes() == getattr(before, name).tobytes(), name
+
+
 def test_viewer_marks_are_restored_and_change_no_contact(getting_up):
     robot, _, result = getting_up
     model = robot.model

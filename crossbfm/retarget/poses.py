@@ -98,15 +98,37 @@ def bounding_volume_marks_off(model) -> Iterator[None]:
 
 def clip_poses(robot: RobotModel, qpos: np.ndarray, *, self_contacts: bool = True) -> ClipPoses:
     """Kinematics of ``qpos`` ``(T, nq)`` and, if ``self_contacts``, MuJoCo's contact count per frame."""
+    with measuring_data(robot) as data:
+        poses = measured_poses(robot, data, qpos)
+        if not self_contacts:
+            return poses
+        screen = robot.measuring.separation
+        unproven = screen.unproven_geoms(poses.geom_xpos, poses.geom_xmat) if screen is not None else None
+        return replace(poses, self_contacts=self_contact_counts(robot, data, qpos, unproven))
+
+
+_SPARE_DATA: weakref.WeakKeyDictionary[RobotModel, list] = weakref.WeakKeyDictionary()
+_SPARE_DATA_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def measuring_data(robot: RobotModel) -> Iterator[object]:
+    """An ``MjData`` of the robot's measuring model for one user at a time, kept for the next one:
+    making one takes about 1 ms on G1 (its 16 MB arena), 0.2 µs a frame of the benchmark's clips
+    and more on short ones. What the pass reads of it, it writes first (``qpos``, then MuJoCo's
+    kinematics and contacts)."""
     import mujoco
 
-    data = mujoco.MjData(robot.measuring.model)
-    poses = measured_poses(robot, data, qpos)
-    if not self_contacts:
-        return poses
-    screen = robot.measuring.separation
-    unproven = screen.unproven_geoms(poses.geom_xpos, poses.geom_xmat) if screen is not None else None
-    return replace(poses, self_contacts=self_contact_counts(robot, data, qpos, unproven))
+    with _SPARE_DATA_LOCK:
+        spare = _SPARE_DATA.setdefault(robot, [])
+        data = spare.pop() if spare else None
+    if data is None:
+        data = mujoco.MjData(robot.measuring.model)
+    try:
+        yield data
+    finally:
+        with _SPARE_DATA_LOCK:
+            _SPARE_DATA.setdefault(robot, []).append(data)
 
 
 def measured_poses(robot: RobotModel, data, qpos: np.ndarray) -> ClipPoses:
@@ -155,35 +177,33 @@ def measure_frames(
     G1 walk the pass peaks at 7 MB of arrays against 53 MB (``tracemalloc``), and the clips a
     worker retargets do not each map and clear fresh pages for them. In a warm process it is
     as fast as one block (G1 walk 14.3 against 13.2-14.7 µs a frame, best and medians of 9)."""
-    import mujoco
-
-    model, geometry, screen = robot.measuring.model, robot.measuring.collision, robot.measuring.separation
-    data = mujoco.MjData(model)
-    num_frames = len(qpos)
-    points_w = np.empty((num_frames, len(point_bodies), 3))
-    lowest_z = np.empty(num_frames)
-    unproven = np.empty((num_frames, model.ngeom), np.bool_) if screen is not None else None
-    state = screen.start() if screen is not None else None
-    feet = [FootGeoms.of(geometry, body) for body in feet if has_collision_geometry(geometry, body)]
-    origin_xy = np.empty((len(feet), num_frames, 2))
-    lowest_now = np.empty((len(feet), num_frames, 3))
-    lowest_later = np.empty((len(feet), max(num_frames - 1, 0), 3))
-    for start in range(0, num_frames, BLOCK_FRAMES):
-        stop = min(start + BLOCK_FRAMES, num_frames)
-        ahead = min(stop + 1, num_frames)  # and the next block's first frame: the feet's points one frame later
-        block = measured_poses(robot, data, qpos[start:ahead])
-        count = stop - start
-        own = ClipPoses(block.body_xpos[:count], block.body_xmat[:count], block.geom_xpos[:count], block.geom_xmat[:count], None)
-        if screen is not None:
-            unproven[start:stop] = screen.unproven_geoms(own.geom_xpos, own.geom_xmat, state)
-        lowest_z[start:stop] = geometry.lowest_point_z(own.geom_xpos, own.geom_xmat)
-        points_w[start:stop] = own.points_w(point_bodies, point_offsets_m)
-        for i, foot_geoms in enumerate(feet):
-            foot = FootTrack.of(foot_geoms, block.geom_xpos, block.geom_xmat, block.body_xpos)
-            origin_xy[i, start:stop] = foot.origin_xy_m[:count]
-            lowest_now[i, start:stop] = foot.lowest_now_w[:count]
-            lowest_later[i, start : ahead - 1] = foot.lowest_later_w
-    contacts = self_contact_counts(robot, data, qpos, unproven)
+    with measuring_data(robot) as data:
+        model, geometry, screen = robot.measuring.model, robot.measuring.collision, robot.measuring.separation
+        num_frames = len(qpos)
+        points_w = np.empty((num_frames, len(point_bodies), 3))
+        lowest_z = np.empty(num_frames)
+        unproven = np.empty((num_frames, model.ngeom), np.bool_) if screen is not None else None
+        state = screen.start() if screen is not None else None
+        feet = [FootGeoms.of(geometry, body) for body in feet if has_collision_geometry(geometry, body)]
+        origin_xy = np.empty((len(feet), num_frames, 2))
+        lowest_now = np.empty((len(feet), num_frames, 3))
+        lowest_later = np.empty((len(feet), max(num_frames - 1, 0), 3))
+        for start in range(0, num_frames, BLOCK_FRAMES):
+            stop = min(start + BLOCK_FRAMES, num_frames)
+            ahead = min(stop + 1, num_frames)  # and the next block's first frame: the feet's points one frame later
+            block = measured_poses(robot, data, qpos[start:ahead])
+            count = stop - start
+            own = ClipPoses(block.body_xpos[:count], block.body_xmat[:count], block.geom_xpos[:count], block.geom_xmat[:count], None)
+            if screen is not None:
+                unproven[start:stop] = screen.unproven_geoms(own.geom_xpos, own.geom_xmat, state)
+            lowest_z[start:stop] = geometry.lowest_point_z(own.geom_xpos, own.geom_xmat)
+            points_w[start:stop] = own.points_w(point_bodies, point_offsets_m)
+            for i, foot_geoms in enumerate(feet):
+                foot = FootTrack.of(foot_geoms, block.geom_xpos, block.geom_xmat, block.body_xpos)
+                origin_xy[i, start:stop] = foot.origin_xy_m[:count]
+                lowest_now[i, start:stop] = foot.lowest_now_w[:count]
+                lowest_later[i, start : ahead - 1] = foot.lowest_later_w
+        contacts = self_contact_counts(robot, data, qpos, unproven)
     tracks = [FootTrack(*arrays) for arrays in zip(origin_xy, lowest_now, lowest_later, strict=True)]
     return FrameMeasures(points_w, lowest_z, contacts, tracks)
 

@@ -117,15 +117,15 @@ class KinematicTree:
 
         qpos = random_configurations(model, np.random.default_rng(0), _CHECKED_CONFIGURATIONS)
         expected = kinematics_frames(model, mujoco.MjData(model), qpos, ("xpos", "xmat", "geom_xpos", "geom_xmat"))
-        return all(
-            np.array_equal(ours, theirs) for ours, theirs in zip(self.poses(qpos), expected.values(), strict=True)
+        return all(  # the bytes: a zero of the other sign counts as a difference
+            ours.tobytes() == theirs.tobytes() for ours, theirs in zip(self.poses(qpos), expected.values(), strict=True)
         )
 
 
 def random_configurations(model, rng: np.random.Generator, count: int) -> np.ndarray:
     """``(count + 1, nq)``: ``model.qpos0``, then ``count`` random configurations: free and ball
     quaternions of random (not unit) length, hinge and slide joints uniform in their ranges
-    (``±pi`` rad or ``±1`` m where unlimited), every fourth of them at its reference value."""
+    (``±pi`` rad or ``±1`` m where unlimited), a quarter of their values (at random) the reference value."""
     qpos = np.tile(model.qpos0, (count + 1, 1))
     for joint in range(model.njnt):
         adr, kind = model.jnt_qposadr[joint], model.jnt_type[joint]
