@@ -10,10 +10,8 @@ import pytest
 
 import crossbfm.robots.mujoco_frames as mujoco_frames
 from crossbfm.robots import compile_robot
-from crossbfm.robots.compiled_kinematics import KinematicTree, random_configurations
+from crossbfm.robots.compiled_kinematics import POSE_FIELDS, KinematicTree, random_configurations
 from crossbfm.robots.resolve import ROBOT_PATH_ENV
-
-POSE_FIELDS = ("xpos", "xmat", "geom_xpos", "geom_xmat")
 
 
 def assert_mujocos_bits(model, qpos: np.ndarray) -> None:

@@ -138,13 +138,10 @@ def measured_poses(robot: RobotModel, data, qpos: np.ndarray) -> ClipPoses:
     tree = robot.measuring.kinematics
     if tree is not None:
         return ClipPoses(*tree.poses(qpos), None)
-    from crossbfm.robots.mujoco_frames import kinematics_frames  # imports numba: only where it is used
+    from crossbfm.robots.compiled_kinematics import POSE_FIELDS  # imports numba: only where it is used
+    from crossbfm.robots.mujoco_frames import kinematics_frames
 
     return ClipPoses(*kinematics_frames(robot.measuring.model, data, qpos, POSE_FIELDS).values(), None)
-
-
-POSE_FIELDS = ("xpos", "xmat", "geom_xpos", "geom_xmat")
-"""The ``MjData`` fields of :class:`ClipPoses`, in its order."""
 
 BLOCK_FRAMES = 256
 """Frames per block of :func:`measure_frames`."""

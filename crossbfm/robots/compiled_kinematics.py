@@ -46,6 +46,10 @@ _CHECKED_CONFIGURATIONS = 64
 
 _COMPILE = {"cache": True, "_nrt": False}
 
+POSE_FIELDS = ("xpos", "xmat", "geom_xpos", "geom_xmat")
+"""The ``MjData`` fields of the arrays :meth:`KinematicTree.poses` gives, in its order (and
+:class:`~crossbfm.retarget.poses.ClipPoses`')."""
+
 
 @dataclass(frozen=True, eq=False)
 class KinematicTree:
@@ -116,7 +120,7 @@ class KinematicTree:
         from crossbfm.robots.mujoco_frames import kinematics_frames
 
         qpos = random_configurations(model, np.random.default_rng(0), _CHECKED_CONFIGURATIONS)
-        expected = kinematics_frames(model, mujoco.MjData(model), qpos, ("xpos", "xmat", "geom_xpos", "geom_xmat"))
+        expected = kinematics_frames(model, mujoco.MjData(model), qpos, POSE_FIELDS)
         return all(  # the bytes: a zero of the other sign counts as a difference
             ours.tobytes() == theirs.tobytes() for ours, theirs in zip(self.poses(qpos), expected.values(), strict=True)
         )
