@@ -14,6 +14,19 @@ import numpy as np
 _AXES = {"X": 0, "Y": 1, "Z": 2}
 
 
+def vector_norm(v: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis ``(..., k)`` -> ``(...)``: the same bits as
+    ``np.linalg.norm(v, axis=-1)`` for real ``v`` of fewer than 8 components, whose squares numpy
+    also adds in order, at 2.5-5x its speed on ``(T, k)`` and ``(T, 8, 3)`` arrays (numpy's
+    reduction over a short last axis is slow)."""
+    if v.shape[-1] >= 8:
+        return np.linalg.norm(v, axis=-1)  # numpy sums these pairwise
+    total = v[..., 0] * v[..., 0]
+    for i in range(1, v.shape[-1]):
+        total = total + v[..., i] * v[..., i]
+    return np.sqrt(total)
+
+
 def quat_mul(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     """Hamilton product ``q1 * q2`` (apply ``q2`` first, then ``q1``)."""
     w1, x1, y1, z1 = np.moveaxis(q1, -1, 0)

@@ -20,7 +20,7 @@ from crossbfm.retarget.requirements import check_retargetable
 from crossbfm.retarget.slip import foot_slip_m_s, human_toe_slip_m_s
 from crossbfm.retarget.targets import KEY_BODY_HUMAN, TargetSettings, build_ik_targets
 from crossbfm.robots.model import RobotModel
-from crossbfm.rotations import quat_difference_rotvec
+from crossbfm.rotations import quat_difference_rotvec, vector_norm
 
 BACKENDS = ("mink", "placo")
 
@@ -169,7 +169,7 @@ def retarget_clip(
     metrics.update({f"scale_{k}": v for k, v in targets.scales.to_json().items()})
     qpos[:, 2] += shift
     key_pos[:, :, 2] += shift[:, None]
-    qpos[:, 3:7] /= np.linalg.norm(qpos[:, 3:7], axis=1, keepdims=True)
+    qpos[:, 3:7] /= vector_norm(qpos[:, 3:7])[:, None]
     motion = RobotMotion(
         clip=human.clip,
         robot=robot.name,

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from crossbfm.robots.geometry import _BOX, _CAPSULE, _CYLINDER, _ELLIPSOID, _MESH, _SPHERE, CollisionGeometry
+from crossbfm.rotations import vector_norm
 
 if TYPE_CHECKING:
     from crossbfm.robots.model import RobotModel
@@ -118,7 +119,7 @@ def lowest_material_points_w(
 
 
 def _mean_speed(step_xy_m: list[np.ndarray], keep: list[np.ndarray], dt_s: float) -> float:
-    speeds = np.concatenate([np.linalg.norm(s, axis=-1)[k] for s, k in zip(step_xy_m, keep, strict=True)]) / dt_s
+    speeds = np.concatenate([vector_norm(s)[k] for s, k in zip(step_xy_m, keep, strict=True)]) / dt_s
     return float(speeds.mean()) if speeds.size else 0.0
 
 

@@ -13,7 +13,10 @@ so the contact counts are MuJoCo's.
 
 Per frame and pair, cheapest test first:
 
-1. **Bounding spheres** (``geom_rbound``, MuJoCo's first test too).
+1. **Bounding spheres** (``geom_rbound``, MuJoCo's first test too), in one pass over every two of
+   the screen's geoms that lists the near pairs without a branch a pair. On G1's retargeted clips
+   33.7 of its 579 pairs a frame are near, and the whole screen takes 0.94-0.97x the time it took
+   going through the pairs one by one with a branch each.
 2. **The gap last proven, less how far the two geoms can have moved since.** Each geom's travel
    is summed frame by frame in the frame of a geom on the root-most body (the whole robot's
    motion cancels): ``|dp| + rbound |dR|_F``, a bound on how far any of its points moved (the
@@ -102,6 +105,9 @@ class SeparationScreen:
             (:data:`TOLERANCE_M`).
         sphere_bound_m: ``(P,)`` sum of the bounding-sphere radii plus ``threshold_m`` (infinite
             for a pair with a plane).
+        sphere_bound_sq_m2: ``(G, G)`` over the screen's geoms ``geoms``, in their order: the
+            square of ``sphere_bound_m`` of the pair of geoms ``i < j`` (``-1`` where they are no
+            pair); ``pair_index`` ``(G, G)`` the pair's row of ``pairs`` (``-1``: none).
         kind: ``(ngeom,)`` support kind; ``size`` ``(ngeom, 3)`` MuJoCo geom sizes [m].
         box_centre, box_half: ``(ngeom, 3)`` each geom's bounding box in its own frame (``geom_aabb``) [m].
         vert_start, vert_count: ``(ngeom,)`` a mesh geom's hull vertices in ``verts`` ``(V, 3)``
@@ -117,6 +123,8 @@ class SeparationScreen:
     pairs: np.ndarray
     threshold_m: np.ndarray
     sphere_bound_m: np.ndarray
+    sphere_bound_sq_m2: np.ndarray
+    pair_index: np.ndarray
     kind: np.ndarray
     size: np.ndarray
     box_centre: np.ndarray
@@ -170,10 +178,14 @@ class SeparationScreen:
         swap = vert_count[pairs[:, 1]] > vert_count[pairs[:, 0]]
         pairs[swap] = pairs[swap][:, ::-1]
         verts = np.concatenate(verts)
+        sphere_bound = _sphere_bounds(model.geom_rbound, pairs, threshold)
+        sphere_bound_sq, pair_index = _pair_tables(geoms, pairs, sphere_bound)
         return cls(
             pairs=pairs,
             threshold_m=threshold,
-            sphere_bound_m=_sphere_bounds(model.geom_rbound, pairs, threshold),
+            sphere_bound_m=sphere_bound,
+            sphere_bound_sq_m2=sphere_bound_sq,
+            pair_index=pair_index,
             kind=kind,
             size=np.array(model.geom_size, np.float64),
             box_centre=np.array(model.geom_aabb[:, :3], np.float64),
@@ -210,6 +222,7 @@ class SeparationScreen:
             np.ascontiguousarray(geom_xpos, np.float64),
             np.ascontiguousarray(geom_xmat, np.float64).reshape(num_frames, -1, 3, 3),
             *self._arguments, *(getattr(state, name) for name in _STATE_FIELDS), unproven, np.empty((4, 3)),
+            np.empty((3, len(self.geoms))), np.empty(len(self.geoms) * (len(self.geoms) - 1) // 2 + 1, np.int64),
         )  # fmt: skip
         return unproven
 
@@ -217,7 +230,7 @@ class SeparationScreen:
     def _arguments(self) -> tuple:
         """What :func:`_unproven_geoms` takes of the screen, in its order (gathered once, not on every call)."""
         return (
-            self.pairs, self.threshold_m, self.sphere_bound_m, self.kind, self.size, self.box_centre, self.box_half,
+            self.pairs, self.threshold_m, self.sphere_bound_sq_m2, self.pair_index, self.kind, self.size, self.box_centre, self.box_half,
             self.vert_start, self.vert_count, self.verts, self.neighbour_start, self.neighbours, self.climb_start, GJK_STEPS, RETRY_STEPS,
             self.rbound_m, self.geoms, self.travel_frame_geom,
         )  # fmt: skip
@@ -230,6 +243,7 @@ class SeparationScreen:
             warm=self.vert_start[self.pairs].copy(),
             support_a=np.zeros(num_pairs),
             failures=np.zeros(num_pairs, np.int64),
+            near_frame=np.full(num_pairs, -2, np.int64),
             travel_m=np.zeros(num_geoms),
             proven_base_m=np.full(num_pairs, -np.inf),
             last_pos=np.zeros((num_geoms, 3)),
@@ -247,6 +261,9 @@ class ScreenState:
         warm: ``(P, 2)`` hull vertex each geom's support climb starts from.
         support_a: ``(P,)`` the first geom's support along the kept axis [m].
         failures: ``(P,)`` frames in a row the pair was not proven apart.
+        near_frame: ``(P,)`` the last frame (counted from the clip's first) the pair's bounding
+            spheres were near; where that is not the frame before, the pair was proven apart
+            there, so its failures start again from zero.
         travel_m: ``(ngeom,)`` each geom's travel bound since the first frame [m].
         proven_base_m: ``(P,)`` last proven gap plus both geoms' travel then [m].
         last_pos, last_rot: ``(ngeom, 3)``, ``(ngeom, 3, 3)`` the last frame's geom poses in the
@@ -258,6 +275,7 @@ class ScreenState:
     warm: np.ndarray
     support_a: np.ndarray
     failures: np.ndarray
+    near_frame: np.ndarray
     travel_m: np.ndarray
     proven_base_m: np.ndarray
     last_pos: np.ndarray
@@ -299,6 +317,18 @@ def _sphere_bounds(rbound_m: np.ndarray, pairs: np.ndarray, threshold_m: np.ndar
     gives a plane (unbounded: it skips the sphere test there, and so does the screen)."""
     first, second = rbound_m[pairs[:, 0]], rbound_m[pairs[:, 1]]
     return np.where((first > 0) & (second > 0), first + second + threshold_m, np.inf)
+
+
+def _pair_tables(geoms: np.ndarray, pairs: np.ndarray, sphere_bound_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(G, G)`` each, over ``geoms`` ``(G,)``: the squared sphere bound of pair ``pairs[p]``
+    (``-1`` where two geoms make no pair) and ``p`` (``-1``), at ``[i, j]`` for ``i < j``."""
+    local = np.searchsorted(geoms, pairs)  # geoms is sorted (np.unique)
+    first, second = local.min(axis=1), local.max(axis=1)
+    bound_sq = np.full((len(geoms), len(geoms)), -1.0)
+    pair_index = np.full((len(geoms), len(geoms)), -1, np.int64)
+    bound_sq[first, second] = sphere_bound_m**2
+    pair_index[first, second] = np.arange(len(pairs))
+    return bound_sq, pair_index
 
 
 def _mesh_hull(model, mesh: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -451,13 +481,14 @@ def _rotate_back(geom_xmat, t, geom, x, y, z):
 
 @numba.njit(**_COMPILE)
 def _unproven_geoms(
-    geom_xpos, geom_xmat, pairs, threshold, sphere_bound, kind, size, box_centre, box_half, vert_start, vert_count,
-    verts, neighbour_start, neighbours, climb_start, max_steps, retry_steps, rbound, geoms, frame_geom, axis_local, warm, support_a,
-    failures, travel, proven_base, last_pos, last_rot, frames_seen, unproven, simplex,
+    geom_xpos, geom_xmat, pairs, threshold, sphere_bound_sq, pair_index, kind, size, box_centre, box_half, vert_start,
+    vert_count, verts, neighbour_start, neighbours, climb_start, max_steps, retry_steps, rbound, geoms, frame_geom, axis_local,
+    warm, support_a, failures, near_frame, travel, proven_base, last_pos, last_rot, frames_seen, unproven, simplex, centres, near,
 ):
     """The screen over frames in order (see the module notes): marks in ``unproven`` ``(T, ngeom)``
     (all false before) the geoms of the pairs it could not prove apart. The state arrays
-    (:class:`ScreenState`) carry from frame to frame; ``simplex`` ``(4, 3)`` is scratch."""
+    (:class:`ScreenState`) carry from frame to frame; ``simplex`` ``(4, 3)``, ``centres``
+    ``(3, G)`` and ``near`` ``(G (G - 1) / 2 + 1,)`` are scratch."""
     num_frames = geom_xpos.shape[0]
     r = frame_geom
     for t in range(num_frames):
@@ -479,14 +510,28 @@ def _unproven_geoms(
                     turned += (cx - last_rot[g, 0, j]) ** 2 + (cy - last_rot[g, 1, j]) ** 2 + (cz - last_rot[g, 2, j]) ** 2
                 last_rot[g, 0, j], last_rot[g, 1, j], last_rot[g, 2, j] = cx, cy, cz
             travel[g] += np.sqrt(moved) + rbound[g] * np.sqrt(turned)
-        for p in range(pairs.shape[0]):
+        num_geoms = geoms.shape[0]
+        for i in range(num_geoms):
+            centres[0, i], centres[1, i], centres[2, i] = geom_xpos[t, geoms[i], 0], geom_xpos[t, geoms[i], 1], geom_xpos[t, geoms[i], 2]
+        num_near = 0  # the near pairs, listed without a branch: the next entry is written, then kept or not
+        for i in range(num_geoms):
+            xi, yi, zi = centres[0, i], centres[1, i], centres[2, i]  # read once: the stores below could alias them
+            for j in range(i + 1, num_geoms):
+                dx, dy, dz = centres[0, j] - xi, centres[1, j] - yi, centres[2, j] - zi
+                near[num_near] = pair_index[i, j]
+                num_near += not dx * dx + dy * dy + dz * dz > sphere_bound_sq[i, j]  # a NaN is near
+        now = frames_seen[0] + t
+        for k in range(num_near):
+            p = near[k]
+            if p < 0:
+                continue  # two geoms of no pair, near only through a NaN
+            if near_frame[p] != now - 1:
+                failures[p] = 0  # proven apart by the spheres on the frame before
+            near_frame[p] = now
             a, b = pairs[p, 0], pairs[p, 1]
             dx = geom_xpos[t, b, 0] - geom_xpos[t, a, 0]
             dy = geom_xpos[t, b, 1] - geom_xpos[t, a, 1]
             dz = geom_xpos[t, b, 2] - geom_xpos[t, a, 2]
-            if dx * dx + dy * dy + dz * dz > sphere_bound[p] * sphere_bound[p]:
-                failures[p] = 0
-                continue
             if kind[a] == _UNSUPPORTED or kind[b] == _UNSUPPORTED:
                 unproven[t, a] = unproven[t, b] = True
                 continue
