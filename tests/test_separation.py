@@ -84,7 +84,7 @@ def test_hull_supports_climb_to_the_maximum_over_every_mesh_vertex():
             for climb_start in (screen.climb_start, np.full_like(screen.climb_start, start)):
                 point = _support(
                     geom, screen.kind, screen.size, screen.vert_start, screen.vert_count, screen.verts,
-                    screen.neighbour_start, screen.neighbours, climb_start, *direction, start,
+                    screen.neighbour_start, screen.neighbours, climb_start, *direction, np.uint64(start),
                 )[:3]  # fmt: skip
                 assert np.dot(point, direction) == pytest.approx((vertices @ direction).max(), abs=1e-12)
 
@@ -151,7 +151,7 @@ def test_primitive_supports_are_the_furthest_points_of_their_shapes():
             direction /= np.linalg.norm(direction)
             point = np.array(
                 _support(geom, screen.kind, screen.size, screen.vert_start, screen.vert_count, screen.verts,
-                         screen.neighbour_start, screen.neighbours, screen.climb_start, *direction, 0)[:3]
+                         screen.neighbour_start, screen.neighbours, screen.climb_start, *direction, np.uint64(0))[:3]
             )  # fmt: skip
             furthest = (samples @ direction).max()
             assert point @ direction >= furthest - 1e-12, model.geom(geom).name

@@ -87,6 +87,11 @@ cells a face (0.81-0.86x) are the same within the 2-core machine's noise."""
 # thousand frames) against the 1e-5 m tolerance, so sums may be reassociated
 # and multiply-adds fused; no finite-math flags, and a 0/0 gives NaN (numpy's error model), which
 # fails every test it reaches: a NaN anywhere leaves its pair unproven.
+#
+# Indices into the arrays are unsigned in the compiled loops (pairs, geoms, hull vertices and their
+# graph, frame): numba wraps a negative signed index around, two or three more instructions on
+# every access, and does not for an unsigned one. On G1's clips that alone makes the screen
+# 1.08-1.12x faster, most of it in the hull climbs and the bounding-sphere pass.
 _FASTMATH = {"nsz", "arcp", "contract", "reassoc"}
 _COMPILE = {"cache": True, "fastmath": _FASTMATH, "error_model": "numpy", "_nrt": False}
 
@@ -107,12 +112,12 @@ class SeparationScreen:
             for a pair with a plane).
         sphere_bound_sq_m2: ``(G, G)`` over the screen's geoms ``geoms``, in their order: the
             square of ``sphere_bound_m`` of the pair of geoms ``i < j`` (``-1`` where they are no
-            pair); ``pair_index`` ``(G, G)`` the pair's row of ``pairs`` (``-1``: none).
+            pair); ``pair_index`` ``(G, G)`` the pair's row of ``pairs`` (``P``: none).
         kind: ``(ngeom,)`` support kind; ``size`` ``(ngeom, 3)`` MuJoCo geom sizes [m].
         box_centre, box_half: ``(ngeom, 3)`` each geom's bounding box in its own frame (``geom_aabb``) [m].
         vert_start, vert_count: ``(ngeom,)`` a mesh geom's hull vertices in ``verts`` ``(V, 3)``
             float32 (geom frame [m]); ``neighbour_start`` ``(V + 1,)`` and ``neighbours`` list each
-            vertex's hull-graph neighbours (rows of ``verts``).
+            vertex's hull-graph neighbours (rows of ``verts``), all unsigned (see the notes on indices).
         climb_start: ``(ngeom, 6, CLIMB_CELLS, CLIMB_CELLS)`` per hull mesh, the row of ``verts``
             that supports the mesh along the centre of each cube-map cell (:func:`_cube_cell`).
         rbound_m: ``(ngeom,)`` bounding-sphere radii about the geom origins (``geom_rbound``) [m].
@@ -157,8 +162,8 @@ class SeparationScreen:
             mujoco.mjtGeom.mjGEOM_BOX: _BOX,
         }
         kind = np.full(model.ngeom, _UNSUPPORTED, np.int64)
-        vert_start = np.zeros(model.ngeom, np.int64)
-        vert_count = np.zeros(model.ngeom, np.int64)
+        vert_start = np.zeros(model.ngeom, np.uint64)
+        vert_count = np.zeros(model.ngeom, np.uint64)
         verts, degrees, neighbours = [np.zeros((0, 3), np.float32)], [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
         num_verts = 0
         geoms = np.unique(pairs)  # the geoms of some pair
@@ -193,8 +198,8 @@ class SeparationScreen:
             vert_start=vert_start,
             vert_count=vert_count,
             verts=np.ascontiguousarray(verts),
-            neighbour_start=np.concatenate([[0], np.cumsum(np.concatenate(degrees))]).astype(np.int32),
-            neighbours=np.concatenate(neighbours).astype(np.int32),
+            neighbour_start=np.concatenate([[0], np.cumsum(np.concatenate(degrees))]).astype(np.uint32),
+            neighbours=np.concatenate(neighbours).astype(np.uint32),
             climb_start=_climb_starts(kind, vert_start, vert_count, verts),
             rbound_m=np.array(model.geom_rbound, np.float64),
             geoms=geoms,
@@ -222,7 +227,7 @@ class SeparationScreen:
             np.ascontiguousarray(geom_xpos, np.float64),
             np.ascontiguousarray(geom_xmat, np.float64).reshape(num_frames, -1, 3, 3),
             *self._arguments, *(getattr(state, name) for name in _STATE_FIELDS), unproven, np.empty((4, 3)),
-            np.empty((3, len(self.geoms))), np.empty(len(self.geoms) * (len(self.geoms) - 1) // 2 + 1, np.int64),
+            np.empty((3, len(self.geoms))), np.empty(len(self.geoms) * (len(self.geoms) - 1) // 2 + 1, np.uint64),
         )  # fmt: skip
         return unproven
 
@@ -230,9 +235,9 @@ class SeparationScreen:
     def _arguments(self) -> tuple:
         """What :func:`_unproven_geoms` takes of the screen, in its order (gathered once, not on every call)."""
         return (
-            self.pairs, self.threshold_m, self.sphere_bound_sq_m2, self.pair_index, self.kind, self.size, self.box_centre, self.box_half,
+            self.pairs.astype(np.uint64), self.threshold_m, self.sphere_bound_sq_m2, self.pair_index, self.kind, self.size, self.box_centre, self.box_half,
             self.vert_start, self.vert_count, self.verts, self.neighbour_start, self.neighbours, self.climb_start, GJK_STEPS, RETRY_STEPS,
-            self.rbound_m, self.geoms, self.travel_frame_geom,
+            self.rbound_m, self.geoms.astype(np.uint64), np.uint64(self.travel_frame_geom),
         )  # fmt: skip
 
     def start(self) -> ScreenState:
@@ -321,11 +326,11 @@ def _sphere_bounds(rbound_m: np.ndarray, pairs: np.ndarray, threshold_m: np.ndar
 
 def _pair_tables(geoms: np.ndarray, pairs: np.ndarray, sphere_bound_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(G, G)`` each, over ``geoms`` ``(G,)``: the squared sphere bound of pair ``pairs[p]``
-    (``-1`` where two geoms make no pair) and ``p`` (``-1``), at ``[i, j]`` for ``i < j``."""
+    (``-1`` where two geoms make no pair) and ``p`` (``P``, the number of pairs), at ``[i, j]`` for ``i < j``."""
     local = np.searchsorted(geoms, pairs)  # geoms is sorted (np.unique)
     first, second = local.min(axis=1), local.max(axis=1)
     bound_sq = np.full((len(geoms), len(geoms)), -1.0)
-    pair_index = np.full((len(geoms), len(geoms)), -1, np.int64)
+    pair_index = np.full((len(geoms), len(geoms)), len(pairs), np.uint64)
     bound_sq[first, second] = sphere_bound_m**2
     pair_index[first, second] = np.arange(len(pairs))
     return bound_sq, pair_index
@@ -366,13 +371,13 @@ def _cube_cell_centres() -> np.ndarray:
 
 
 def _climb_starts(kind: np.ndarray, vert_start: np.ndarray, vert_count: np.ndarray, verts: np.ndarray) -> np.ndarray:
-    """``(ngeom, 6, CLIMB_CELLS, CLIMB_CELLS)`` int32: for each hull mesh, the row of ``verts`` that
+    """``(ngeom, 6, CLIMB_CELLS, CLIMB_CELLS)`` uint32: for each hull mesh, the row of ``verts`` that
     supports it along each cube-map cell's centre direction (zero for the other geoms)."""
     centres = _cube_cell_centres().reshape(-1, 3)
-    starts = np.zeros((len(kind), 6, CLIMB_CELLS, CLIMB_CELLS), np.int32)
+    starts = np.zeros((len(kind), 6, CLIMB_CELLS, CLIMB_CELLS), np.uint32)
     for geom in np.flatnonzero(kind == _HULL):
         hull = verts[vert_start[geom] : vert_start[geom] + vert_count[geom]].astype(np.float64)
-        starts[geom] = (vert_start[geom] + np.argmax(centres @ hull.T, axis=1)).reshape(6, CLIMB_CELLS, CLIMB_CELLS)
+        starts[geom] = (int(vert_start[geom]) + np.argmax(centres @ hull.T, axis=1)).reshape(6, CLIMB_CELLS, CLIMB_CELLS)
     return starts
 
 
@@ -422,7 +427,7 @@ def _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, n
         y = size[geom, 1] if wy >= 0 else -size[geom, 1]
         z = size[geom, 2] if wz >= 0 else -size[geom, 2]
         return x, y, z, warm
-    best = warm
+    best = np.uint64(warm)
     best_value = verts[best, 0] * wx + verts[best, 1] * wy + verts[best, 2] * wz
     if k == _VERTICES:
         for v in range(vert_start[geom], vert_start[geom] + vert_count[geom]):
@@ -438,7 +443,7 @@ def _support(geom, kind, size, vert_start, vert_count, verts, neighbour_start, n
     climbing = True
     while climbing:
         climbing = False
-        for e in range(neighbour_start[best], neighbour_start[best + 1]):
+        for e in range(np.uint64(neighbour_start[best]), np.uint64(neighbour_start[best + np.uint64(1)])):
             v = neighbours[e]
             value = verts[v, 0] * wx + verts[v, 1] * wy + verts[v, 2] * wz
             if value > best_value:
@@ -489,10 +494,10 @@ def _unproven_geoms(
     (all false before) the geoms of the pairs it could not prove apart. The state arrays
     (:class:`ScreenState`) carry from frame to frame; ``simplex`` ``(4, 3)``, ``centres``
     ``(3, G)`` and ``near`` ``(G (G - 1) / 2 + 1,)`` are scratch."""
-    num_frames = geom_xpos.shape[0]
+    num_frames, num_geoms, num_pairs = np.uint64(geom_xpos.shape[0]), np.uint64(geoms.shape[0]), np.uint64(pairs.shape[0])
     r = frame_geom
     for t in range(num_frames):
-        moving = frames_seen[0] + t > 0
+        moving = frames_seen[0] > 0 or t > 0
         for g in geoms:
             # pose in the frame geom's frame: R_r^T (p - p_r), R_r^T R
             px = geom_xpos[t, g, 0] - geom_xpos[t, r, 0]
@@ -510,20 +515,19 @@ def _unproven_geoms(
                     turned += (cx - last_rot[g, 0, j]) ** 2 + (cy - last_rot[g, 1, j]) ** 2 + (cz - last_rot[g, 2, j]) ** 2
                 last_rot[g, 0, j], last_rot[g, 1, j], last_rot[g, 2, j] = cx, cy, cz
             travel[g] += np.sqrt(moved) + rbound[g] * np.sqrt(turned)
-        num_geoms = geoms.shape[0]
         for i in range(num_geoms):
             centres[0, i], centres[1, i], centres[2, i] = geom_xpos[t, geoms[i], 0], geom_xpos[t, geoms[i], 1], geom_xpos[t, geoms[i], 2]
-        num_near = 0  # the near pairs, listed without a branch: the next entry is written, then kept or not
+        num_near = np.uint64(0)  # the near pairs, listed without a branch: the next entry is written, then kept or not
         for i in range(num_geoms):
             xi, yi, zi = centres[0, i], centres[1, i], centres[2, i]  # read once: the stores below could alias them
-            for j in range(i + 1, num_geoms):
+            for j in range(i + np.uint64(1), num_geoms):
                 dx, dy, dz = centres[0, j] - xi, centres[1, j] - yi, centres[2, j] - zi
                 near[num_near] = pair_index[i, j]
-                num_near += not dx * dx + dy * dy + dz * dz > sphere_bound_sq[i, j]  # a NaN is near
-        now = frames_seen[0] + t
+                num_near += np.uint64(not dx * dx + dy * dy + dz * dz > sphere_bound_sq[i, j])  # a NaN is near
+        now = frames_seen[0] + np.int64(t)
         for k in range(num_near):
             p = near[k]
-            if p < 0:
+            if p == num_pairs:
                 continue  # two geoms of no pair, near only through a NaN
             if near_frame[p] != now - 1:
                 failures[p] = 0  # proven apart by the spheres on the frame before
@@ -593,7 +597,7 @@ def _unproven_geoms(
             if not kept:
                 axis_local[p, 0], axis_local[p, 1], axis_local[p, 2] = _rotate_back(geom_xmat, t, a, ux, uy, uz)
                 support_a[p] = ux * (ax - geom_xpos[t, a, 0]) + uy * (ay - geom_xpos[t, a, 1]) + uz * (az - geom_xpos[t, a, 2])
-    frames_seen[0] += num_frames
+    frames_seen[0] += np.int64(num_frames)
 
 
 @numba.njit(**_COMPILE)
