@@ -91,7 +91,8 @@ cells a face (0.81-0.86x) are the same within the 2-core machine's noise."""
 # Indices into the arrays are unsigned in the compiled loops (pairs, geoms, hull vertices and their
 # graph, frame): numba wraps a negative signed index around, two or three more instructions on
 # every access, and does not for an unsigned one. On G1's clips that alone makes the screen
-# 1.08-1.12x faster, most of it in the hull climbs and the bounding-sphere pass.
+# 1.10-1.13x faster (best of 11, alternating in one process), most of it in the hull climbs and the
+# bounding-sphere pass, which by ``perf`` now take about 40 % and 25 % of the screen's time.
 _FASTMATH = {"nsz", "arcp", "contract", "reassoc"}
 _COMPILE = {"cache": True, "fastmath": _FASTMATH, "error_model": "numpy", "_nrt": False}
 
