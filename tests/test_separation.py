@@ -307,3 +307,19 @@ def test_a_plane_is_never_proven_apart_by_its_bounding_sphere():
     np.testing.assert_array_equal(reference > 0, np.arange(40) % 2 == 1)
     unproven = SeparationScreen.of_model(model).unproven_geoms(*geom_poses(model, qpos))
     assert unproven.any(axis=1)[reference > 0].all()
+
+
+def test_a_nan_pose_leaves_the_pairs_it_reaches_unproven():
+    robot = compile_robot("g1")
+    screen = robot.measuring.separation
+    poses = clip_poses(robot, np.tile(robot.standing_qpos, (3, 1)), self_contacts=False)
+    assert not screen.unproven_geoms(poses.geom_xpos, poses.geom_xmat).any()  # standing: free
+    geom = int(screen.pairs[0, 0])
+    one = poses.geom_xpos.copy()
+    one[1, geom] = np.nan
+    unproven = screen.unproven_geoms(one, poses.geom_xmat)
+    assert unproven[1, geom] and not unproven[0].any()
+    every = poses.geom_xpos.copy()
+    every[1] = np.nan  # every centre distance NaN: every two geoms near, pairs or not
+    unproven = screen.unproven_geoms(every, poses.geom_xmat)
+    assert unproven[1, screen.geoms].all() and not unproven[0].any()
