@@ -143,6 +143,7 @@ def measured_poses(robot: RobotModel, data, qpos: np.ndarray) -> ClipPoses:
 
     return ClipPoses(*kinematics_frames(robot.measuring.model, data, qpos, POSE_FIELDS).values(), None)
 
+
 BLOCK_FRAMES = 256
 """Frames per block of :func:`measure_frames`."""
 

@@ -109,11 +109,10 @@ class SeparationScreen:
             pair's axis is kept).
         threshold_m: ``(P,)`` pair margin (MuJoCo's: the larger geom margin) plus the tolerance
             (:data:`TOLERANCE_M`).
-        sphere_bound_m: ``(P,)`` sum of the bounding-sphere radii plus ``threshold_m`` (infinite
-            for a pair with a plane).
-        sphere_bound_sq_m2: ``(G, G)`` over the screen's geoms ``geoms``, in their order: the
-            square of ``sphere_bound_m`` of the pair of geoms ``i < j`` (``-1`` where they are no
-            pair); ``pair_index`` ``(G, G)`` the pair's row of ``pairs`` (``P``: none).
+        sphere_bound_sq_m2: ``(G, G)`` over the screen's geoms ``geoms``, in their order: for the
+            pair of geoms ``i < j``, the square of the sum of their bounding-sphere radii plus its
+            ``threshold_m`` (infinite for a pair with a plane; ``-1`` where they are no pair);
+            ``pair_index`` ``(G, G)`` the pair's row of ``pairs`` (``P``: none).
         kind: ``(ngeom,)`` support kind; ``size`` ``(ngeom, 3)`` MuJoCo geom sizes [m].
         box_centre, box_half: ``(ngeom, 3)`` each geom's bounding box in its own frame (``geom_aabb``) [m].
         vert_start, vert_count: ``(ngeom,)`` a mesh geom's hull vertices in ``verts`` ``(V, 3)``
@@ -128,7 +127,6 @@ class SeparationScreen:
 
     pairs: np.ndarray
     threshold_m: np.ndarray
-    sphere_bound_m: np.ndarray
     sphere_bound_sq_m2: np.ndarray
     pair_index: np.ndarray
     kind: np.ndarray
@@ -184,12 +182,10 @@ class SeparationScreen:
         swap = vert_count[pairs[:, 1]] > vert_count[pairs[:, 0]]
         pairs[swap] = pairs[swap][:, ::-1]
         verts = np.concatenate(verts)
-        sphere_bound = _sphere_bounds(model.geom_rbound, pairs, threshold)
-        sphere_bound_sq, pair_index = _pair_tables(geoms, pairs, sphere_bound)
+        sphere_bound_sq, pair_index = _pair_tables(geoms, pairs, _sphere_bounds(model.geom_rbound, pairs, threshold))
         return cls(
             pairs=pairs,
             threshold_m=threshold,
-            sphere_bound_m=sphere_bound,
             sphere_bound_sq_m2=sphere_bound_sq,
             pair_index=pair_index,
             kind=kind,
